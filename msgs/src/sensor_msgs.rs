@@ -1,0 +1,111 @@
+//! `sensor_msgs`: images and camera calibration.
+
+use crate::schema::ros_message;
+use crate::std_msgs::{Header, HEADER};
+use serde::{Deserialize, Serialize};
+
+/// An uncompressed image. See [`crate::image`] for checked constructors and accessors.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Image {
+    pub header: Header,
+    /// Rows, pixels.
+    pub height: u32,
+    /// Columns, pixels.
+    pub width: u32,
+    /// Pixel encoding as in `sensor_msgs/image_encodings.hpp`: `rgb8`, `32FC1`, ...
+    pub encoding: String,
+    /// 1 if multi-byte channels are big-endian.
+    pub is_bigendian: u8,
+    /// Row length in bytes (at least width * bytes per pixel).
+    pub step: u32,
+    /// `step * height` bytes, row-major.
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+ros_message!(
+    Image,
+    IMAGE,
+    "sensor_msgs",
+    "Image",
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n",
+    [HEADER]
+);
+
+/// A region of interest of an image, pixels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegionOfInterest {
+    pub x_offset: u32,
+    pub y_offset: u32,
+    pub height: u32,
+    pub width: u32,
+    pub do_rectify: bool,
+}
+ros_message!(
+    RegionOfInterest,
+    REGION_OF_INTEREST,
+    "sensor_msgs",
+    "RegionOfInterest",
+    "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+    []
+);
+
+/// Camera calibration. `k` is the row-major 3x3 intrinsic matrix (pixels), `p` the 3x4
+/// projection matrix of the rectified image, `r` the rectification rotation, `d` the
+/// distortion coefficients of `distortion_model` (`plumb_bob`, ...).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+    pub binning_x: u32,
+    pub binning_y: u32,
+    pub roi: RegionOfInterest,
+}
+ros_message!(
+    CameraInfo,
+    CAMERA_INFO,
+    "sensor_msgs",
+    "CameraInfo",
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\n\
+     float64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\n\
+     sensor_msgs/RegionOfInterest roi\n",
+    [HEADER, REGION_OF_INTEREST]
+);
+
+impl CameraInfo {
+    /// Calibration of an undistorted pinhole camera with focal lengths `fx`, `fy` and
+    /// principal point `cx`, `cy` (pixels).
+    pub fn pinhole(
+        header: Header,
+        width: u32,
+        height: u32,
+        fx: f64,
+        fy: f64,
+        cx: f64,
+        cy: f64,
+    ) -> Self {
+        CameraInfo {
+            header,
+            height,
+            width,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            binning_x: 0,
+            binning_y: 0,
+            roi: RegionOfInterest::default(),
+        }
+    }
+
+    /// `(fx, fy, cx, cy)` from `k`, pixels.
+    pub fn intrinsics(&self) -> (f64, f64, f64, f64) {
+        (self.k[0], self.k[4], self.k[2], self.k[5])
+    }
+}

@@ -1,0 +1,21 @@
+//! Links the binaries of this crate against the project's libtorch so they run without
+//! LD_LIBRARY_PATH, and with the `cuda` feature keeps `libtorch_cuda` linked.
+
+fn main() {
+    println!("cargo:rerun-if-changed=build.rs");
+    // Exported by torch-sys (`links = "tch"`) to crates that depend on it directly.
+    let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        println!("cargo:warning=torch-sys did not report its libtorch lib dir; binaries need LD_LIBRARY_PATH");
+        return;
+    };
+    println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_some() {
+        // The linker's --as-needed drops libtorch_cuda (nothing references its symbols
+        // directly), and then CUDA is never registered with the dispatcher.
+        println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
+        println!("cargo:rustc-link-arg=-L{lib}");
+        println!("cargo:rustc-link-arg=-ltorch");
+        println!("cargo:rustc-link-arg=-ltorch_cuda");
+        println!("cargo:rustc-link-arg=-Wl,--as-needed");
+    }
+}

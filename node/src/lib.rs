@@ -1,0 +1,8 @@
+//! defnet: forecasts the depth of future camera frames (DeFNet, Nag et al. 2021) as a ROS 2 node.
+//!
+//! Data flows one way: transport (DDS, or MCAP replay) -> sync/window -> model -> outputs.
+//! This library holds the parts; the `defnet` binary is a thin command line over it.
+
+pub mod bag;
+pub mod sample;
+pub mod torch_info;
