@@ -8,6 +8,8 @@
 //!
 //! This crate does not depend on torch: a planner can use it on its own.
 
+#[cfg(feature = "proptest")]
+pub mod arbitrary;
 pub mod cdr;
 pub mod image;
 pub mod schema;

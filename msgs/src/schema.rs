@@ -84,6 +84,23 @@ pub trait RosMessage: Serialize + DeserializeOwned {
     }
 }
 
+/// Declares the [`MessageType`] static of a message struct and implements [`RosMessage`] for it.
+macro_rules! ros_message {
+    ($ty:ty, $static:ident, $pkg:literal, $name:literal, $def:expr, [$($dep:expr),* $(,)?]) => {
+        #[doc = concat!("Names and schema of `", $pkg, "/msg/", $name, "`.")]
+        pub static $static: $crate::schema::MessageType = $crate::schema::MessageType {
+            package: $pkg,
+            name: $name,
+            definition: $def,
+            dependencies: &[$(&$dep),*],
+        };
+        impl $crate::schema::RosMessage for $ty {
+            const TYPE: &'static $crate::schema::MessageType = &$static;
+        }
+    };
+}
+pub(crate) use ros_message;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,20 +142,3 @@ mod tests {
         assert_eq!(text, "int32 sec\nuint32 nanosec\n");
     }
 }
-
-/// Declares the [`MessageType`] static of a message struct and implements [`RosMessage`] for it.
-macro_rules! ros_message {
-    ($ty:ty, $static:ident, $pkg:literal, $name:literal, $def:expr, [$($dep:expr),* $(,)?]) => {
-        #[doc = concat!("Names and schema of `", $pkg, "/msg/", $name, "`.")]
-        pub static $static: $crate::schema::MessageType = $crate::schema::MessageType {
-            package: $pkg,
-            name: $name,
-            definition: $def,
-            dependencies: &[$(&$dep),*],
-        };
-        impl $crate::schema::RosMessage for $ty {
-            const TYPE: &'static $crate::schema::MessageType = &$static;
-        }
-    };
-}
-pub(crate) use ros_message;
