@@ -438,14 +438,13 @@ fn below(rng: &mut TestRng, n: usize) -> usize {
 fn bag_info_cli_matches_rosbags_counts_and_reports_damage() {
     let dir = tempfile::tempdir().unwrap();
     let folder = dir.path().join("drive");
-    defnet::sample::SampleDrive {
-        frames: 6,
+    let params = defnet::synth::SynthParams {
+        frames: 5,
         width: 64,
         height: 32,
         ..Default::default()
-    }
-    .write(&folder)
-    .unwrap();
+    };
+    defnet::synth::write_sequence(&params, 1, &folder, || {}).unwrap();
     let out = defnet()
         .args(["bag", "info"])
         .arg(&folder)
@@ -454,9 +453,18 @@ fn bag_info_cli_matches_rosbags_counts_and_reports_damage() {
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("Messages:          30\n"), "{text}");
-    assert!(text.contains("Duration:          0.500000000s\n"), "{text}");
-    assert!(text.contains("Topic: /camera/image_raw | Type: sensor_msgs/msg/Image | Count: 6 | Serialization Format: cdr"), "{text}");
+    assert!(text.contains("Duration:          0.400000000s\n"), "{text}");
+    assert!(text.contains("Topic: /camera/image_raw | Type: sensor_msgs/msg/Image | Count: 5 | Serialization Format: cdr"), "{text}");
     assert!(text.contains("Compression:       zstd"), "{text}");
+    let report = rosbag_tool(&["summary", "--bag", folder.to_str().unwrap()]);
+    for (topic, count) in report["rosbags"].as_object().unwrap() {
+        let line = format!(
+            "Topic: {topic} | Type: {} | Count: {count} |",
+            report["types"][topic].as_str().unwrap()
+        );
+        assert!(text.contains(&line), "{line} missing in\n{text}");
+    }
+    assert_eq!(report["rosbags"].as_object().unwrap().len(), 6);
 
     let file = folder.join("drive_0.mcap");
     let bytes = std::fs::read(&file).unwrap();
@@ -474,14 +482,19 @@ fn bag_info_cli_matches_rosbags_counts_and_reports_damage() {
 
 #[test]
 fn bundled_sample_bag_is_what_its_command_regenerates() {
+    // The command is stated once, in bags/README.md; run it with the output redirected.
+    let readme = std::fs::read_to_string(common::repo().join("bags/README.md")).unwrap();
+    let line = readme
+        .lines()
+        .find(|l| l.trim_start().starts_with("defnet synth "))
+        .expect("command in bags/README.md");
+    let mut args: Vec<String> = line.split_whitespace().skip(1).map(String::from).collect();
+    let out_at = args.iter().position(|a| a == "--out").expect("--out") + 1;
+    assert_eq!(args[out_at], "bags/sample");
     let dir = tempfile::tempdir().unwrap();
     let fresh = dir.path().join("sample");
-    // The command in bags/README.md: `defnet bag sample --out bags/sample` (default parameters).
-    let out = defnet()
-        .args(["bag", "sample", "--out"])
-        .arg(&fresh)
-        .output()
-        .unwrap();
+    args[out_at] = fresh.to_string_lossy().into_owned();
+    let out = defnet().args(&args).output().unwrap();
     assert!(
         out.status.success(),
         "{}",

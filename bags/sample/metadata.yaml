@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 2900000000
+    nanoseconds: 6900000000
   starting_time:
     nanoseconds_since_epoch: 1765000000000000000
-  message_count: 150
+  message_count: 420
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 30
+    message_count: 70
   - topic_metadata:
       name: /camera/camera_info
       type: sensor_msgs/msg/CameraInfo
@@ -50,7 +50,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 30
+    message_count: 70
   - topic_metadata:
       name: /camera/flow
       type: sensor_msgs/msg/Image
@@ -72,7 +72,29 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 30
+    message_count: 70
+  - topic_metadata:
+      name: /camera/flow_occlusion
+      type: sensor_msgs/msg/Image
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 5
+        reliability: best_effort
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: ''
+    message_count: 70
   - topic_metadata:
       name: /camera/depth_gt
       type: sensor_msgs/msg/Image
@@ -94,7 +116,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 30
+    message_count: 70
   - topic_metadata:
       name: /tf
       type: tf2_msgs/msg/TFMessage
@@ -116,7 +138,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 30
+    message_count: 70
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -126,7 +148,7 @@ rosbag2_bagfile_information:
     starting_time:
       nanoseconds_since_epoch: 1765000000000000000
     duration:
-      nanoseconds: 2900000000
-    message_count: 150
+      nanoseconds: 6900000000
+    message_count: 420
   custom_data: null
   ros_distro: jazzy

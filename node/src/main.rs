@@ -1,8 +1,9 @@
 //! `defnet`: the command line. Thin: every subcommand calls into the library.
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use defnet::bag::BagInfo;
+use defnet::synth::{self, SynthParams};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -20,11 +21,13 @@ struct Cli {
 enum Command {
     /// Show the libtorch runtime: CUDA availability, threads.
     Info,
-    /// Inspect and make rosbag2 MCAP bags.
+    /// Inspect rosbag2 MCAP bags.
     Bag {
         #[command(subcommand)]
         command: BagCommand,
     },
+    /// Generate synthetic drives with exact depth, flow and poses as rosbag2 bags.
+    Synth(SynthArgs),
 }
 
 #[derive(Subcommand)]
@@ -34,18 +37,100 @@ enum BagCommand {
         /// A `.mcap` file or a rosbag2 bag folder.
         bag: PathBuf,
     },
-    /// Write the small analytic sample drive (the bundled `bags/sample`).
-    Sample {
-        /// Output bag folder (or `.mcap` file).
+    /// Write a PNG contact sheet (image | depth | flow) of a few frames of a bag.
+    ContactSheet {
+        bag: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        #[arg(long, default_value_t = 30)]
-        frames: u32,
-        #[arg(long, default_value_t = 256)]
-        width: u32,
-        #[arg(long, default_value_t = 128)]
-        height: u32,
+        /// Number of frames (rows), evenly spaced over the bag.
+        #[arg(long, default_value_t = 4)]
+        frames: usize,
     },
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Output: the bag folder (one sequence) or the dataset folder (several).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 256)]
+    width: u32,
+    #[arg(long, default_value_t = 128)]
+    height: u32,
+    /// Frames per second.
+    #[arg(long, default_value_t = 10.0)]
+    fps: f64,
+    /// Frames per sequence.
+    #[arg(long, default_value_t = 100)]
+    frames: u32,
+    /// Number of sequences; more than one writes a dataset with `manifest.json`.
+    #[arg(long, default_value_t = 1)]
+    sequences: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera height above the road, metres.
+    #[arg(long, default_value_t = 1.65)]
+    camera_height: f64,
+    /// Drive without stops.
+    #[arg(long)]
+    no_stops: bool,
+}
+
+fn synth(args: SynthArgs) -> Result<()> {
+    let params = SynthParams {
+        width: args.width,
+        height: args.height,
+        fps: args.fps,
+        frames: args.frames,
+        camera_height: args.camera_height,
+        stops: !args.no_stops,
+    };
+    anyhow::ensure!(
+        params.width >= 16 && params.height >= 16,
+        "image must be at least 16x16"
+    );
+    anyhow::ensure!(
+        params.fps > 0.0 && params.frames > 0,
+        "--fps and --frames must be positive"
+    );
+    let bar = indicatif::ProgressBar::new(params.frames as u64 * args.sequences as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let started = std::time::Instant::now();
+    if args.sequences <= 1 {
+        let w = synth::write_sequence(
+            &params,
+            synth::dataset::sequence_seed(args.seed, 0),
+            &args.out,
+            || bar.inc(1),
+        )?;
+        bar.finish_and_clear();
+        let total = started.elapsed().as_secs_f64();
+        tracing::info!(
+            bag = %args.out.display(),
+            frames = w.info.frames,
+            distance_m = format!("{:.1}", w.info.distance),
+            render_fps = format!("{:.1}", w.info.frames as f64 / w.render_seconds),
+            total_fps = format!("{:.1}", w.info.frames as f64 / total),
+            threads = rayon::current_num_threads(),
+            "sequence written"
+        );
+    } else {
+        let m = synth::write_dataset(&params, args.seed, args.sequences, &args.out, || bar.inc(1))?;
+        bar.finish_and_clear();
+        let count = |s: &str| m.sequences.iter().filter(|q| q.split == s).count();
+        tracing::info!(
+            dataset = %args.out.display(),
+            train = count("train"),
+            val = count("val"),
+            test = count("test"),
+            seconds = format!("{:.1}", started.elapsed().as_secs_f64()),
+            "dataset written"
+        );
+    }
+    Ok(())
 }
 
 fn main() -> Result<()> {
@@ -65,23 +150,12 @@ fn main() -> Result<()> {
             print!("{info}");
         }
         Command::Bag {
-            command:
-                BagCommand::Sample {
-                    out,
-                    frames,
-                    width,
-                    height,
-                },
+            command: BagCommand::ContactSheet { bag, out, frames },
         } => {
-            let drive = defnet::sample::SampleDrive {
-                frames,
-                width,
-                height,
-                ..Default::default()
-            };
-            let summary = drive.write(&out)?;
-            tracing::info!(messages = summary.message_count, file = %summary.file.display(), "sample bag written");
+            defnet::viz::contact_sheet(&bag, &out, frames)?;
+            tracing::info!(png = %out.display(), "contact sheet written");
         }
+        Command::Synth(args) => synth(args)?,
     }
     Ok(())
 }

@@ -222,6 +222,24 @@ def to_plain(store, typename, value):
     return out
 
 
+def summary(args):
+    """Topic counts and types as rosbags and mcap-ros2-support see a bag."""
+    from rosbags.highlevel import AnyReader
+
+    counts, types = {}, {}
+    with AnyReader([Path(args.bag)], default_typestore=typestore()) as reader:
+        for conn, _, raw in reader.messages():
+            reader.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            types[conn.topic] = conn.msgtype
+    mcap_counts = {}
+    if Path(args.bag).is_file():
+        for m in read_mcap_ros2(args.bag):
+            mcap_counts[m[0]] = mcap_counts.get(m[0], 0) + 1
+    print(json.dumps({"rosbags": counts, "types": types, "mcap_ros2": mcap_counts}))
+    return 0
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -233,8 +251,10 @@ def main():
     w.add_argument("--spec", required=True)
     w.add_argument("--out", required=True)
     w.add_argument("--writer", choices=["rosbags", "mcap_ros2"], required=True)
+    s = sub.add_parser("summary")
+    s.add_argument("--bag", required=True)
     args = p.parse_args()
-    sys.exit(check(args) if args.cmd == "check" else write(args))
+    sys.exit({"check": check, "write": write, "summary": summary}[args.cmd](args))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,22 @@
+//! Topic names and frame ids: defined once, used by the generator, the node, replay and tests.
+
+/// Camera image (`sensor_msgs/Image`, rgb8/bgr8/mono8).
+pub const IMAGE: &str = "/camera/image_raw";
+/// Camera calibration (`sensor_msgs/CameraInfo`).
+pub const CAMERA_INFO: &str = "/camera/camera_info";
+/// Optical flow from frame t-1 to frame t (`sensor_msgs/Image` 32FC2, pixels, on frame t-1's
+/// grid, stamped like frame t).
+pub const FLOW: &str = "/camera/flow";
+/// Pixels of frame t-1 that are not visible in frame t (`sensor_msgs/Image` mono8, 255 =
+/// occluded or outside the image), stamped like `FLOW`.
+pub const FLOW_OCCLUSION: &str = "/camera/flow_occlusion";
+/// Ground-truth depth (`sensor_msgs/Image` 32FC1, metres): for evaluation only, never read by
+/// training.
+pub const DEPTH_GT: &str = "/camera/depth_gt";
+/// Transforms (`tf2_msgs/TFMessage`): the camera's pose in the world.
+pub const TF: &str = "/tf";
+
+/// Fixed world frame of generated drives.
+pub const WORLD_FRAME: &str = "world";
+/// The camera's optical frame (x right, y down, z forward).
+pub const CAMERA_FRAME: &str = "camera_optical_frame";
