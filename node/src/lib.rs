@@ -4,6 +4,7 @@
 //! This library holds the parts; the `defnet` binary is a thin command line over it.
 
 pub mod bag;
+pub mod model;
 pub mod synth;
 pub mod topics;
 pub mod torch_info;

@@ -1,0 +1,281 @@
+//! Batched camera geometry on tensors (f32). Conventions: camera frame x right, y down,
+//! z forward; pixel coordinates in ROS's convention (pixel (u, v) has its centre at (u, v));
+//! `T_a_b` (a 4x4 tensor) maps points from frame b to frame a; depth in metres along z.
+
+use tch::{Kind, Tensor};
+
+/// Smallest angle treated as non-zero by the axis-angle maps, radians.
+const SMALL_ANGLE: f64 = 1e-6;
+
+/// Skew-symmetric matrices `[v]x` of vectors `v`: B x 3 -> B x 3 x 3.
+pub fn skew(v: &Tensor) -> Tensor {
+    let (x, y, z) = (v.select(1, 0), v.select(1, 1), v.select(1, 2));
+    let o = x.zeros_like();
+    Tensor::stack(&[&o, &(-&z), &y, &z, &o, &(-&x), &(-&y), &x, &o], 1).view([-1, 3, 3])
+}
+
+/// Rotation matrices from axis-angle vectors (Rodrigues): B x 3 -> B x 3 x 3.
+pub fn axis_angle_to_matrix(aa: &Tensor) -> Tensor {
+    let theta = aa.norm_scalaropt_dim(2, [1], true).clamp_min(SMALL_ANGLE); // B x 1
+    let k = skew(&(aa / &theta));
+    let (s, c) = (theta.sin().unsqueeze(-1), theta.cos().unsqueeze(-1));
+    let eye = Tensor::eye(3, (aa.kind(), aa.device())).unsqueeze(0);
+    eye + &k * s + k.matmul(&k) * (1.0 - c)
+}
+
+/// Axis-angle vectors of rotation matrices (the log map): B x 3 x 3 -> B x 3. Angles in [0, pi).
+pub fn matrix_to_axis_angle(r: &Tensor) -> Tensor {
+    let trace = r
+        .diagonal(0, 1, 2)
+        .sum_dim_intlist([1i64].as_slice(), false, r.kind());
+    let cos = ((trace - 1.0) / 2.0).clamp(-1.0 + 1e-7, 1.0 - 1e-7);
+    let theta = cos.acos().unsqueeze(1); // B x 1
+    let at = |i: i64, j: i64| r.select(1, i).select(1, j);
+    let vee = Tensor::stack(
+        &[
+            at(2, 1) - at(1, 2),
+            at(0, 2) - at(2, 0),
+            at(1, 0) - at(0, 1),
+        ],
+        1,
+    );
+    // theta / (2 sin theta), with its series near 0.
+    let small = theta.lt(1e-4);
+    let series: Tensor = 0.5 + theta.square() / 12.0;
+    let factor = series.where_self(&small, &(&theta / (2.0 * theta.sin())));
+    vee * factor
+}
+
+/// 4x4 transforms `[R t; 0 1]` from axis-angle and translation (B x 3 each); with `invert`,
+/// the inverse transform `[R^T, -R^T t]` (monodepth2's `transformation_from_parameters`).
+pub fn transform_from_parameters(aa: &Tensor, t: &Tensor, invert: bool) -> Tensor {
+    let r = axis_angle_to_matrix(aa);
+    let (r, t) = if invert {
+        let rt = r.transpose(1, 2);
+        let t = -rt.matmul(&t.unsqueeze(-1));
+        (rt, t)
+    } else {
+        (r, t.unsqueeze(-1))
+    };
+    let top = Tensor::cat(&[r, t], 2); // B x 3 x 4
+    let bottom = Tensor::from_slice(&[0f32, 0.0, 0.0, 1.0])
+        .to_kind(aa.kind())
+        .to_device(aa.device())
+        .view([1, 1, 4])
+        .expand([aa.size()[0], 1, 4], true);
+    Tensor::cat(&[top, bottom], 1)
+}
+
+/// Axis-angle and translation of 4x4 transforms: B x 4 x 4 -> (B x 3, B x 3).
+pub fn parameters_from_transform(t: &Tensor) -> (Tensor, Tensor) {
+    let r = t.narrow(1, 0, 3).narrow(2, 0, 3);
+    (matrix_to_axis_angle(&r), t.narrow(1, 0, 3).select(2, 3))
+}
+
+/// Inverse of rigid 4x4 transforms.
+pub fn invert_transform(t: &Tensor) -> Tensor {
+    let r = t.narrow(1, 0, 3).narrow(2, 0, 3).transpose(1, 2);
+    let p = t.narrow(1, 0, 3).narrow(2, 3, 1);
+    let top = Tensor::cat(&[r.shallow_clone(), -r.matmul(&p)], 2);
+    Tensor::cat(&[top, t.narrow(1, 3, 1)], 1)
+}
+
+/// Intrinsics of an image resized by `factor` (e.g. 0.5): focal lengths and principal point
+/// scale, the latter in ROS's pixel-centre convention (`c' = (c + 0.5) * factor - 0.5`).
+pub fn scale_intrinsics(k: &Tensor, factor: f64) -> Tensor {
+    let s = Tensor::from_slice(&[
+        factor as f32,
+        1.0,
+        factor as f32,
+        1.0,
+        factor as f32,
+        factor as f32,
+        1.0,
+        1.0,
+        1.0,
+    ])
+    .to_kind(k.kind())
+    .to_device(k.device())
+    .view([1, 3, 3]);
+    let o = (factor - 1.0) * 0.5;
+    let offset = Tensor::from_slice(&[0f32, 0.0, o as f32, 0.0, 0.0, o as f32, 0.0, 0.0, 0.0])
+        .to_kind(k.kind())
+        .to_device(k.device())
+        .view([1, 3, 3]);
+    k * s + offset
+}
+
+/// Homogeneous pixel grid (u, v, 1) for an H x W image: 3 x (H W), row-major.
+fn pixel_grid(h: i64, w: i64, kind: Kind, device: tch::Device) -> Tensor {
+    let u = Tensor::arange(w, (kind, device))
+        .view([1, w])
+        .expand([h, w], true);
+    let v = Tensor::arange(h, (kind, device))
+        .view([h, 1])
+        .expand([h, w], true);
+    Tensor::stack(
+        &[
+            u.reshape([-1]),
+            v.reshape([-1]),
+            Tensor::ones([h * w], (kind, device)),
+        ],
+        0,
+    )
+}
+
+/// Camera-frame points of every pixel at its depth, homogeneous: depth B x 1 x H x W and
+/// `inv_k` B x 3 x 3 -> B x 4 x (H W).
+pub fn backproject(depth: &Tensor, inv_k: &Tensor) -> Tensor {
+    let (b, h, w) = (depth.size()[0], depth.size()[2], depth.size()[3]);
+    let pix = pixel_grid(h, w, depth.kind(), depth.device()).unsqueeze(0);
+    let rays = inv_k.matmul(&pix); // B x 3 x HW
+    let points = rays * depth.view([b, 1, h * w]);
+    Tensor::cat(
+        &[
+            points,
+            Tensor::ones([b, 1, h * w], (depth.kind(), depth.device())),
+        ],
+        1,
+    )
+}
+
+/// Projects homogeneous points (B x 4 x N, in a frame b) through `T_a_b` and K into an H x W
+/// image of camera a. Returns the sampling grid for `grid_sampler` (B x H x W x 2, normalised
+/// with `align_corners = false`) and the depth of the points in camera a (B x 1 x H x W).
+pub fn project(points: &Tensor, k: &Tensor, t_a_b: &Tensor, h: i64, w: i64) -> (Tensor, Tensor) {
+    let b = points.size()[0];
+    let cam = t_a_b.matmul(points).narrow(1, 0, 3); // B x 3 x N
+    let pix = k.matmul(&cam);
+    let z = pix.narrow(1, 2, 1);
+    let uv = pix.narrow(1, 0, 2) / z.clamp_min(1e-6);
+    let u = (uv.select(1, 0) * 2.0 + 1.0) / w as f64 - 1.0;
+    let v = (uv.select(1, 1) * 2.0 + 1.0) / h as f64 - 1.0;
+    let grid = Tensor::stack(&[u, v], 2).view([b, h, w, 2]);
+    (grid, cam.narrow(1, 2, 1).view([b, 1, h, w]))
+}
+
+/// Synthesises the target view from a source image: for each target pixel, back-project with
+/// the target depth, move into the source camera with `T_source_target`, sample the source
+/// bilinearly. Returns the warped image and a mask of target pixels that land inside the source
+/// image in front of its camera.
+pub fn inverse_warp(
+    source: &Tensor,
+    target_depth: &Tensor,
+    t_source_target: &Tensor,
+    k: &Tensor,
+) -> (Tensor, Tensor) {
+    let (h, w) = (source.size()[2], source.size()[3]);
+    let points = backproject(target_depth, &k.inverse());
+    let (grid, z) = project(&points, k, t_source_target, h, w);
+    // grid_sampler modes: bilinear (0), border padding (1).
+    let warped = source.grid_sampler(&grid, 0, 1, false);
+    let inside = grid.abs().le(1.0).all_dim(3, false).unsqueeze(1);
+    let valid = inside.logical_and(&z.gt(1e-3)).to_kind(source.kind());
+    (warped, valid)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn t(v: &[f32], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(v).view(shape)
+    }
+
+    fn max_abs(a: &Tensor) -> f64 {
+        a.abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn rodrigues_matches_nalgebra_and_log_inverts_it() {
+        let vs = [
+            [0.3f32, -0.2, 0.1],
+            [0.0, 0.0, 1.2],
+            [1e-8, 0.0, 0.0],
+            [-2.0, 1.0, 0.5],
+            [0.0, 2.9, 0.0],
+        ];
+        let flat: Vec<f32> = vs.iter().flatten().copied().collect();
+        let aa = t(&flat, &[5, 3]);
+        let r = axis_angle_to_matrix(&aa);
+        for (i, v) in vs.iter().enumerate() {
+            let expected =
+                Rotation3::from_scaled_axis(Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64));
+            for a in 0..3 {
+                for b in 0..3 {
+                    let got = r.double_value(&[i as i64, a, b]);
+                    assert!(
+                        (got - expected[(a as usize, b as usize)]).abs() < 1e-6,
+                        "{v:?}"
+                    );
+                }
+            }
+        }
+        let back = matrix_to_axis_angle(&r);
+        assert!(max_abs(&(back - &aa)) < 1e-4);
+    }
+
+    #[test]
+    fn transform_inverse_round_trips() {
+        let aa = t(&[0.1, -0.3, 0.2], &[1, 3]);
+        let tr = t(&[1.0, 2.0, -0.5], &[1, 3]);
+        let m = transform_from_parameters(&aa, &tr, false);
+        let inv = transform_from_parameters(&aa, &tr, true);
+        let eye = Tensor::eye(4, (Kind::Float, tch::Device::Cpu)).unsqueeze(0);
+        assert!(max_abs(&(m.matmul(&inv) - &eye)) < 1e-6);
+        assert!(max_abs(&(invert_transform(&m) - &inv)) < 1e-6);
+        let (aa2, tr2) = parameters_from_transform(&m);
+        assert!(max_abs(&(aa2 - aa)) < 1e-5 && max_abs(&(tr2 - tr)) < 1e-6);
+    }
+
+    fn k(fx: f32, cx: f32, cy: f32) -> Tensor {
+        t(&[fx, 0.0, cx, 0.0, fx, cy, 0.0, 0.0, 1.0], &[1, 3, 3])
+    }
+
+    #[test]
+    fn identity_pose_warps_an_image_onto_itself() {
+        let img = Tensor::rand([1, 3, 12, 20], (Kind::Float, tch::Device::Cpu));
+        let depth = Tensor::rand([1, 1, 12, 20], (Kind::Float, tch::Device::Cpu)) * 10.0 + 1.0;
+        let eye = Tensor::eye(4, (Kind::Float, tch::Device::Cpu)).unsqueeze(0);
+        let (warped, valid) = inverse_warp(&img, &depth, &eye, &k(15.0, 9.5, 5.5));
+        assert!(max_abs(&(warped - &img)) < 1e-5);
+        assert_eq!(valid.sum(Kind::Float).double_value(&[]), 240.0);
+    }
+
+    #[test]
+    fn translation_moves_a_fronto_parallel_plane_by_f_t_over_z() {
+        // Source: a horizontal ramp, value = u, so bilinear sampling is exact.
+        let (h, w) = (8i64, 32i64);
+        let ramp = Tensor::arange(w, (Kind::Float, tch::Device::Cpu))
+            .view([1, 1, 1, w])
+            .expand([1, 1, h, w], true)
+            .contiguous();
+        let (f, z, tx) = (20.0f32, 10.0f32, 1.5f32);
+        let depth = Tensor::full([1, 1, h, w], z as f64, (Kind::Float, tch::Device::Cpu));
+        // T_source_target: the source camera is tx to the left of the target camera, so
+        // points move +tx in x from target to source coordinates.
+        let t_st = transform_from_parameters(
+            &t(&[0.0, 0.0, 0.0], &[1, 3]),
+            &t(&[tx, 0.0, 0.0], &[1, 3]),
+            false,
+        );
+        let (warped, valid) = inverse_warp(&ramp, &depth, &t_st, &k(f, 15.5, 3.5));
+        let shift = (f * tx / z) as f64; // 3 px
+        for u in 0..(w - 4) {
+            let got = warped.double_value(&[0, 0, 4, u]);
+            assert!((got - (u as f64 + shift)).abs() < 1e-4, "u={u}: {got}");
+            assert_eq!(valid.double_value(&[0, 0, 4, u]), 1.0);
+        }
+        assert_eq!(valid.double_value(&[0, 0, 4, w - 1]), 0.0);
+    }
+
+    #[test]
+    fn scaled_intrinsics_keep_pixel_centres() {
+        let k2 = scale_intrinsics(&k(100.0, 63.5, 31.5), 0.5);
+        assert!((k2.double_value(&[0, 0, 0]) - 50.0).abs() < 1e-6);
+        assert!((k2.double_value(&[0, 0, 2]) - 31.5).abs() < 1e-6);
+        assert!((k2.double_value(&[0, 1, 2]) - 15.5).abs() < 1e-6);
+        assert_eq!(k2.double_value(&[0, 2, 2]), 1.0);
+    }
+}

@@ -1,0 +1,250 @@
+//! The self-supervised losses: photometric error (L1 + SSIM), per-pixel minimum reprojection
+//! with automasking (monodepth2), edge-aware smoothness, pose consistency, on an image pyramid.
+//!
+//! The paper's objective is `L = a L_mpe + (1-a) L_ds + l L_sm + g L_pc`. Here the L1 and SSIM
+//! terms are combined per pixel before the minimum over sources (as monodepth2 does), with
+//! weights `l1` and `ssim`; the paper's setting is `l1 = 0.4, ssim = 0.6`.
+
+use super::geometry::{
+    inverse_warp, invert_transform, parameters_from_transform, scale_intrinsics,
+    transform_from_parameters,
+};
+use tch::{Kind, Tensor};
+
+/// Weights of the loss terms.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub l1: f64,
+    pub ssim: f64,
+    pub smoothness: f64,
+    pub pose_consistency: f64,
+}
+
+impl LossWeights {
+    /// The paper's a = 0.4, l = 0.5, g = 0.6.
+    pub fn paper() -> Self {
+        LossWeights {
+            l1: 0.4,
+            ssim: 0.6,
+            smoothness: 0.5,
+            pose_consistency: 0.6,
+        }
+    }
+
+    /// monodepth2's 0.15 L1 + 0.85 SSIM and smoothness 1e-3 (trains far faster; FACTS.md).
+    pub fn monodepth2() -> Self {
+        LossWeights {
+            l1: 0.15,
+            ssim: 0.85,
+            smoothness: 1e-3,
+            pose_consistency: 0.6,
+        }
+    }
+}
+
+/// SSIM index per pixel and channel over 3x3 windows (reflection padded): B x C x H x W.
+pub fn ssim(x: &Tensor, y: &Tensor) -> Tensor {
+    const C1: f64 = 0.01 * 0.01;
+    const C2: f64 = 0.03 * 0.03;
+    let pool = |t: &Tensor| {
+        t.reflection_pad2d([1, 1, 1, 1]).avg_pool2d(
+            [3, 3],
+            [1, 1],
+            [0, 0],
+            false,
+            true,
+            None::<i64>,
+        )
+    };
+    let (mx, my) = (pool(x), pool(y));
+    let sx = pool(&(x * x)) - &mx * &mx;
+    let sy = pool(&(y * y)) - &my * &my;
+    let sxy = pool(&(x * y)) - &mx * &my;
+    let n = (&mx * &my * 2.0 + C1) * (sxy * 2.0 + C2);
+    let d = (&mx * &mx + &my * &my + C1) * (sx + sy + C2);
+    n / d
+}
+
+/// Per-pixel photometric error B x 1 x H x W: `l1 |x - y| + ssim (1 - SSIM) / 2`, channel mean.
+pub fn photometric_error(pred: &Tensor, target: &Tensor, w: &LossWeights) -> Tensor {
+    let l1 = (pred - target)
+        .abs()
+        .mean_dim([1i64].as_slice(), true, Kind::Float);
+    let dssim: Tensor = (1.0 - ssim(pred, target)) / 2.0;
+    let dssim = dssim
+        .clamp(0.0, 1.0)
+        .mean_dim([1i64].as_slice(), true, Kind::Float);
+    l1 * w.l1 + dssim * w.ssim
+}
+
+/// Per-pixel minimum over sources of the reprojection error (B x 1 x H x W), and with
+/// `automask` the mask of pixels where some warped source beats every unwarped source (pixels
+/// that move with the camera, or a still camera, are left out: their minimum is the unwarped
+/// error, which carries no gradient).
+pub fn min_reprojection(
+    target: &Tensor,
+    warped: &[Tensor],
+    sources: &[Tensor],
+    w: &LossWeights,
+    automask: bool,
+) -> (Tensor, Tensor) {
+    let reproj: Vec<Tensor> = warped
+        .iter()
+        .map(|x| photometric_error(x, target, w))
+        .collect();
+    let reproj = Tensor::cat(&reproj, 1);
+    if !automask {
+        let (min, _) = reproj.min_dim(1, true);
+        return (min, Tensor::ones_like(&reproj.narrow(1, 0, 1)));
+    }
+    // A tiny offset breaks exact ties in favour of the reprojection, deterministically.
+    let identity: Vec<Tensor> = sources
+        .iter()
+        .map(|x| photometric_error(x, target, w) + 1e-5)
+        .collect();
+    let combined = Tensor::cat(&[Tensor::cat(&identity, 1), reproj], 1);
+    let (min, idx) = combined.min_dim(1, true);
+    let mask = idx.ge(sources.len() as i64).to_kind(Kind::Float);
+    (min, mask)
+}
+
+/// Edge-aware smoothness of mean-normalised disparity (B x 1 x H x W) against the image.
+pub fn smoothness(disp: &Tensor, image: &Tensor) -> Tensor {
+    let d = disp / (disp.mean_dim([2i64, 3].as_slice(), true, Kind::Float) + 1e-7);
+    let (h, w) = (d.size()[2], d.size()[3]);
+    let dx = |t: &Tensor| (t.narrow(3, 0, w - 1) - t.narrow(3, 1, w - 1)).abs();
+    let dy = |t: &Tensor| (t.narrow(2, 0, h - 1) - t.narrow(2, 1, h - 1)).abs();
+    let ix = dx(image).mean_dim([1i64].as_slice(), true, Kind::Float);
+    let iy = dy(image).mean_dim([1i64].as_slice(), true, Kind::Float);
+    (dx(&d) * (-ix).exp()).mean(Kind::Float) + (dy(&d) * (-iy).exp()).mean(Kind::Float)
+}
+
+/// Pose consistency: under constant velocity the past step `P_{t -> t+k}` equals the inverse
+/// of the future step `P_{t+2k -> t+k}`; L1 between their 6-vectors (axis-angle, translation).
+/// (The paper writes the difference of the two poses themselves, which would force them equal.)
+pub fn pose_consistency(t_past: &Tensor, t_future: &Tensor) -> Tensor {
+    let (a1, p1) = parameters_from_transform(t_past);
+    let (a2, p2) = parameters_from_transform(&invert_transform(t_future));
+    (a1 - a2).abs().mean(Kind::Float) + (p1 - p2).abs().mean(Kind::Float)
+}
+
+/// Axis-angle + translation (B x 6) to `T` (B x 4 x 4).
+pub fn transform_from_vec(v: &Tensor) -> Tensor {
+    transform_from_parameters(&v.narrow(1, 0, 3), &v.narrow(1, 3, 3), false)
+}
+
+/// A target view, its source views and the geometry linking them.
+pub struct Views<'a> {
+    /// B x 3 x H x W, values in [0, 1].
+    pub target: &'a Tensor,
+    pub sources: &'a [Tensor],
+    /// `T_source_target` per source: maps target-camera points into source i's camera.
+    pub t_source_target: &'a [Tensor],
+    /// Intrinsics of the full-resolution images, B x 3 x 3 (ROS pixel-centre convention).
+    pub k: &'a Tensor,
+}
+
+/// Photometric loss of the target synthesised from the sources with `depth` (the target's,
+/// B x 1 x H x W, metres), averaged over an average-pooled image pyramid (`levels` >= 1; level
+/// l at 1/2^l resolution, K rescaled): the widened basin helps optimisation early on.
+/// Returns (loss, automask of level 0).
+pub fn pyramid_photometric_loss(
+    views: &Views,
+    depth: &Tensor,
+    levels: usize,
+    w: &LossWeights,
+    automask: bool,
+) -> (Tensor, Tensor) {
+    let mut total = Tensor::zeros([], (Kind::Float, views.target.device()));
+    let mut mask0 = None;
+    let levels = levels.max(1);
+    for level in 0..levels {
+        let f = 0.5f64.powi(level as i32);
+        let s = 1i64 << level;
+        let down = |x: &Tensor| {
+            if level == 0 {
+                x.shallow_clone()
+            } else {
+                x.avg_pool2d([s, s], [s, s], [0, 0], false, true, None::<i64>)
+            }
+        };
+        let (tgt, dep, kl) = (
+            down(views.target),
+            down(depth),
+            scale_intrinsics(views.k, f),
+        );
+        let srcs: Vec<Tensor> = views.sources.iter().map(down).collect();
+        let warped: Vec<Tensor> = srcs
+            .iter()
+            .zip(views.t_source_target)
+            .map(|(s, t)| inverse_warp(s, &dep, t, &kl).0)
+            .collect();
+        let (min, mask) = min_reprojection(&tgt, &warped, &srcs, w, automask);
+        total += min.mean(Kind::Float);
+        mask0.get_or_insert(mask);
+    }
+    let mask = mask0.unwrap_or_else(|| Tensor::ones_like(depth));
+    (total / levels as f64, mask)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ssim_of_an_image_with_itself_is_one() {
+        let x = Tensor::rand([2, 3, 10, 12], (Kind::Float, tch::Device::Cpu));
+        let s = ssim(&x, &x);
+        assert!((s - 1.0).abs().max().double_value(&[]) < 1e-4);
+        let y = Tensor::rand([2, 3, 10, 12], (Kind::Float, tch::Device::Cpu));
+        assert!(ssim(&x, &y).mean(Kind::Float).double_value(&[]) < 0.5);
+        let e = photometric_error(&x, &x, &LossWeights::monodepth2());
+        assert!(e.abs().max().double_value(&[]) < 1e-5);
+    }
+
+    #[test]
+    fn automask_drops_pixels_a_still_source_already_explains() {
+        let target = Tensor::rand([1, 3, 8, 8], (Kind::Float, tch::Device::Cpu));
+        let other = Tensor::rand([1, 3, 8, 8], (Kind::Float, tch::Device::Cpu));
+        // Source identical to the target (a still camera): the unwarped source wins everywhere.
+        let (_, mask) = min_reprojection(
+            &target,
+            &[other.shallow_clone()],
+            &[target.shallow_clone()],
+            &LossWeights::monodepth2(),
+            true,
+        );
+        assert_eq!(mask.sum(Kind::Float).double_value(&[]), 0.0);
+        // A warp that reproduces the target beats an unrelated unwarped source everywhere.
+        let (min, mask) = min_reprojection(
+            &target,
+            &[target.shallow_clone()],
+            &[other],
+            &LossWeights::monodepth2(),
+            true,
+        );
+        assert_eq!(mask.sum(Kind::Float).double_value(&[]), 64.0);
+        assert!(min.max().double_value(&[]) < 1e-6);
+    }
+
+    #[test]
+    fn smoothness_is_zero_for_constant_disparity_and_has_gradients() {
+        let img = Tensor::rand([1, 3, 8, 8], (Kind::Float, tch::Device::Cpu));
+        let flat = Tensor::full([1, 1, 8, 8], 0.3, (Kind::Float, tch::Device::Cpu));
+        assert!(smoothness(&flat, &img).double_value(&[]).abs() < 1e-7);
+        let disp =
+            Tensor::rand([1, 1, 8, 8], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let l = smoothness(&disp, &img);
+        l.backward();
+        assert!(disp.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
+
+    #[test]
+    fn pose_consistency_is_zero_under_constant_velocity() {
+        let step = Tensor::from_slice(&[0.01f32, -0.02, 0.005, 0.1, 0.0, 1.0]).view([1, 6]);
+        let past = transform_from_vec(&step);
+        let future = invert_transform(&past);
+        assert!(pose_consistency(&past, &future).double_value(&[]) < 1e-6);
+        assert!(pose_consistency(&past, &past).double_value(&[]) > 0.1);
+    }
+}

@@ -1,0 +1,6 @@
+//! DeFNet in tch. So far: the geometry and the self-supervised losses (monodepth2's `layers.py`
+//! in spirit: each operation one small, tested function). The networks, training, evaluation
+//! and the streaming forecaster build on these.
+
+pub mod geometry;
+pub mod losses;
