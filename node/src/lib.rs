@@ -4,6 +4,7 @@
 //! This library holds the parts; the `defnet` binary is a thin command line over it.
 
 pub mod bag;
+pub mod bench;
 pub mod model;
 pub mod synth;
 pub mod topics;

@@ -28,6 +28,270 @@ enum Command {
     },
     /// Generate synthetic drives with exact depth, flow and poses as rosbag2 bags.
     Synth(SynthArgs),
+    /// Train the Oracle and DeFNet (self-supervised, odometry poses from /tf).
+    Train(TrainArgs),
+    /// Evaluate forecasts on the test split: the paper's metrics against the baselines.
+    Eval(EvalArgs),
+    /// Plot a training log (NAME.log.jsonl) as a loss-curve PNG.
+    PlotLoss {
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Forward time per new frame: streaming cache vs full-window recompute.
+    Model {
+        /// Input sizes, HxW.
+        #[arg(long, value_delimiter = ',', default_value = "64x128,128x256,256x512")]
+        sizes: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "5,10")]
+        horizons: Vec<usize>,
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        /// CPU threads for libtorch (default: its own choice).
+        #[arg(long)]
+        threads: Option<i32>,
+        #[arg(long, value_enum, default_value = "f32")]
+        precision: defnet::model::forecaster::Precision,
+    },
+}
+
+fn bench_model(
+    sizes: &[String],
+    horizons: &[usize],
+    iters: usize,
+    threads: Option<i32>,
+    precision: defnet::model::forecaster::Precision,
+) -> Result<()> {
+    if let Some(t) = threads {
+        tch::set_num_threads(t);
+    }
+    let mut devices = vec![tch::Device::Cpu];
+    if tch::Cuda::is_available() {
+        devices.push(tch::Device::Cuda(0));
+    }
+    println!("| device | precision | threads | input | horizons | streaming ms/frame | recompute ms/frame | speedup |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for device in devices {
+        for size in sizes {
+            let (h, w) = size.split_once('x').context("sizes are HxW")?;
+            let (h, w): (i64, i64) = (h.parse()?, w.parse()?);
+            let p = if device.is_cuda() || precision != defnet::model::forecaster::Precision::F16 {
+                precision
+            } else {
+                defnet::model::forecaster::Precision::F32
+            };
+            let b = defnet::bench::bench_model(h, w, horizons, device, p, iters)?;
+            println!(
+                "| {} | {} | {} | {}x{} | {:?} | {:.1} | {:.1} | {:.2}x |",
+                b.device,
+                b.precision,
+                b.threads,
+                b.height,
+                b.width,
+                b.horizons,
+                b.streaming_ms,
+                b.recompute_ms,
+                b.speedup()
+            );
+        }
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Dataset folder (with manifest.json: its test split), a folder of bags, or one bag.
+    #[arg(long)]
+    data: PathBuf,
+    /// Folder with oracle.safetensors and defnet_k*.safetensors (default: the shipped models/).
+    #[arg(long, default_value = "models")]
+    weights: PathBuf,
+    /// Also write the table as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write PNG strips (frame t | ground truth t+k | forecast | Copy-Last | error) here.
+    #[arg(long)]
+    viz: Option<PathBuf>,
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let oracle = args.weights.join("oracle.safetensors");
+    let mut forecasters: Vec<PathBuf> = std::fs::read_dir(&args.weights)
+        .with_context(|| format!("reading {}", args.weights.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            name.starts_with("defnet_k") && name.ends_with(".safetensors")
+        })
+        .collect();
+    forecasters.sort();
+    let (table, images) =
+        defnet::model::eval::evaluate(&args.data, &oracle, &forecasters, args.viz.as_deref())?;
+    println!("{} test forecasts from {}", images, args.data.display());
+    print!("{}", defnet::model::eval::markdown(&table));
+    if let Some(path) = args.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&table)?)?;
+    }
+    Ok(())
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TrainStage {
+    /// The Oracle, then every horizon (side by side, one thread each).
+    All,
+    Oracle,
+    Forecast,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Dataset folder (with manifest.json: its train split), a folder of bags, or one bag.
+    #[arg(long)]
+    data: PathBuf,
+    /// Where weights, configs and logs go.
+    #[arg(long, default_value = "models")]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value = "tiny")]
+    preset: defnet::model::config::Preset,
+    /// Forecast horizons in frames.
+    #[arg(long, value_delimiter = ',', default_value = "5,10")]
+    horizons: Vec<usize>,
+    #[arg(long, value_enum, default_value = "all")]
+    stage: TrainStage,
+    /// Oracle weights for the forecast stage (default: OUT/oracle.safetensors).
+    #[arg(long)]
+    oracle: Option<PathBuf>,
+    /// Optimiser steps per job.
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// Forecast-stage steps (default: --steps).
+    #[arg(long)]
+    forecast_steps: Option<usize>,
+    /// Wall-clock budget per job, minutes.
+    #[arg(long)]
+    minutes: Option<f64>,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Ablation: no flow branch.
+    #[arg(long)]
+    no_flow: bool,
+    /// Ablation: no automask.
+    #[arg(long)]
+    no_automask: bool,
+    /// The paper's loss weights instead of monodepth2's.
+    #[arg(long)]
+    paper_weights: bool,
+    /// Flow input noise, pixels.
+    #[arg(long, default_value_t = 0.5)]
+    flow_noise: f64,
+    /// Continue from existing checkpoints.
+    #[arg(long)]
+    resume: bool,
+    /// Name suffix for ablation runs (e.g. `_noflow`).
+    #[arg(long, default_value = "")]
+    suffix: String,
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    use defnet::model::losses::LossWeights;
+    use defnet::model::train::{self as tr, Stage, TrainOptions};
+    let options = |stage: Stage| {
+        let mut o = TrainOptions::new(stage);
+        o.steps = args.steps;
+        o.minutes = args.minutes;
+        o.batch = args.batch;
+        o.seed = args.seed;
+        o.use_flow = !args.no_flow;
+        o.automask = !args.no_automask;
+        o.flow_noise = args.flow_noise;
+        o.resume = args.resume;
+        if args.paper_weights {
+            o.weights = LossWeights::paper();
+        }
+        o
+    };
+    let bar = |name: &str| {
+        let b = indicatif::ProgressBar::new(0);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(&format!(
+                "{name:>12} {{bar:30}} {{pos}}/{{len}} {{msg}} eta {{eta}}"
+            ))
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    };
+    let multi = indicatif::MultiProgress::new();
+    let oracle_path = args
+        .oracle
+        .clone()
+        .unwrap_or_else(|| args.out.join("oracle.safetensors"));
+    if matches!(args.stage, TrainStage::All | TrainStage::Oracle) {
+        tch::set_num_threads(2);
+        let c = tr::train(
+            &args.data,
+            &args.out,
+            "oracle",
+            &options(Stage::Oracle),
+            &multi.add(bar("oracle")),
+        )?;
+        tracing::info!(
+            steps = c.step,
+            seconds = format!("{:.0}", c.seconds),
+            samples_per_s = format!("{:.1}", c.samples_per_second),
+            loss = c.last_loss,
+            "oracle trained"
+        );
+    }
+    if matches!(args.stage, TrainStage::All | TrainStage::Forecast) {
+        // One thread per job: two single-threaded jobs use 2 cores better than one job with two.
+        tch::set_num_threads(1);
+        std::thread::scope(|scope| -> Result<()> {
+            let jobs: Vec<_> = args
+                .horizons
+                .iter()
+                .map(|&k| {
+                    let name = format!("defnet_k{k}{}", args.suffix);
+                    let mut o = options(Stage::Forecast {
+                        k,
+                        oracle: oracle_path.clone(),
+                    });
+                    o.steps = args.forecast_steps.unwrap_or(args.steps);
+                    let b = multi.add(bar(&name));
+                    let (data, out) = (args.data.clone(), args.out.clone());
+                    scope.spawn(move || tr::train(&data, &out, &name, &o, &b).map(|c| (name, c)))
+                })
+                .collect();
+            for j in jobs {
+                let (name, c) = j
+                    .join()
+                    .map_err(|_| anyhow::anyhow!("training thread panicked"))??;
+                tracing::info!(
+                    job = name,
+                    steps = c.step,
+                    seconds = format!("{:.0}", c.seconds),
+                    samples_per_s = format!("{:.1}", c.samples_per_second),
+                    loss = c.last_loss,
+                    "forecaster trained"
+                );
+            }
+            Ok(())
+        })?;
+    }
+    Ok(())
 }
 
 #[derive(Subcommand)]
@@ -156,6 +420,28 @@ fn main() -> Result<()> {
             tracing::info!(png = %out.display(), "contact sheet written");
         }
         Command::Synth(args) => synth(args)?,
+        Command::Train(args) => train(args)?,
+        Command::Eval(args) => eval(args)?,
+        Command::PlotLoss { log, out } => {
+            let text = std::fs::read_to_string(&log)
+                .with_context(|| format!("reading {}", log.display()))?;
+            let losses: Vec<f64> = text
+                .lines()
+                .filter_map(|l| serde_json::from_str::<defnet::model::train::LogLine>(l).ok())
+                .map(|l| l.loss)
+                .collect();
+            defnet::viz::loss_curve(&losses, 50, &out)?;
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Model {
+                    sizes,
+                    horizons,
+                    iters,
+                    threads,
+                    precision,
+                },
+        } => bench_model(&sizes, &horizons, iters, threads, precision)?,
     }
     Ok(())
 }

@@ -41,6 +41,18 @@ pub fn depth_image(depth: &[f32], width: u32, height: u32, min: f32, max: f32) -
     })
 }
 
+/// Values in [0, 1] through the colour map (NaN black).
+pub fn colour_map_image(values: &[f32], width: u32, height: u32) -> RgbImage {
+    RgbImage::from_fn(width, height, |x, y| {
+        let v = values[(y * width + x) as usize];
+        if v.is_finite() {
+            colour_map(v)
+        } else {
+            Rgb([0, 0, 0])
+        }
+    })
+}
+
 /// Flow (du, dv pixels) in the usual colour wheel: hue is direction, saturation is magnitude
 /// relative to `max_magnitude`. Pixels flagged in `mask` are grey.
 pub fn flow_image(
@@ -163,5 +175,52 @@ pub fn contact_sheet(bag: &Path, out: &Path, frames: usize) -> anyhow::Result<()
         }
     }
     sheet.save(out)?;
+    Ok(())
+}
+
+/// A loss curve (moving average over `window` steps) as a PNG: x is the step, y spans the
+/// curve's range with horizontal grid lines at quarters. No text: the numbers are in the log.
+pub fn loss_curve(losses: &[f64], window: usize, out: &Path) -> anyhow::Result<()> {
+    let (w, h) = (800u32, 300u32);
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let smooth: Vec<f64> = (0..losses.len())
+        .map(|i| {
+            let a = i.saturating_sub(window.max(1) - 1);
+            losses[a..=i].iter().sum::<f64>() / (i - a + 1) as f64
+        })
+        .filter(|v| v.is_finite())
+        .collect();
+    if smooth.len() >= 2 {
+        let lo = smooth.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = smooth
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+            .max(lo + 1e-12);
+        for q in 0..=4 {
+            let y = ((h - 21) as f64 * q as f64 / 4.0) as u32 + 10;
+            for x in 0..w {
+                img.put_pixel(x, y, Rgb([225, 225, 225]));
+            }
+        }
+        let mut prev: Option<(i64, i64)> = None;
+        for (i, v) in smooth.iter().enumerate() {
+            let x = (i as f64 / (smooth.len() - 1) as f64 * (w - 1) as f64) as i64;
+            let y = 10 + ((hi - v) / (hi - lo) * (h - 21) as f64) as i64;
+            if let Some((px, py)) = prev {
+                let steps = (x - px).abs().max((y - py).abs()).max(1);
+                for s in 0..=steps {
+                    let (xx, yy) = (px + (x - px) * s / steps, py + (y - py) * s / steps);
+                    img.put_pixel(
+                        xx.clamp(0, w as i64 - 1) as u32,
+                        yy.clamp(0, h as i64 - 1) as u32,
+                        Rgb([200, 40, 40]),
+                    );
+                }
+            }
+            prev = Some((x, y));
+        }
+    }
+    img.save(out)?;
     Ok(())
 }

@@ -2,5 +2,11 @@
 //! in spirit: each operation one small, tested function). The networks, training, evaluation
 //! and the streaming forecaster build on these.
 
+pub mod config;
+pub mod data;
+pub mod eval;
+pub mod forecaster;
 pub mod geometry;
 pub mod losses;
+pub mod nets;
+pub mod train;

@@ -1,0 +1,63 @@
+//! One config struct for shapes, widths and horizons, saved beside the weights.
+
+use serde::{Deserialize, Serialize};
+
+/// Network presets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Narrow encoders for 2 CPU cores, 64x128 input.
+    Tiny,
+}
+
+/// Everything that fixes the networks' shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub preset: Preset,
+    /// Input size, pixels.
+    pub height: i64,
+    pub width: i64,
+    /// Channels of the RGB encoder's levels (level l at 1/2^(l+1) resolution).
+    pub rgb_channels: Vec<i64>,
+    /// Channels of the flow encoder's levels.
+    pub flow_channels: Vec<i64>,
+    /// Hidden channels of the recurrent forecasting cells per level.
+    pub hidden_channels: Vec<i64>,
+    /// Channels of the depth decoder per level.
+    pub decoder_channels: Vec<i64>,
+    /// Past frames in a window and the stride between them (frames t-9, t-6, t-3, t).
+    pub window: usize,
+    pub stride: usize,
+    /// Horizon k in frames (0 for the after-the-fact Oracle).
+    pub horizon: usize,
+    /// Depth range of the disparity mapping, metres.
+    pub min_depth: f64,
+    pub max_depth: f64,
+    /// Local correlation radius of the flow decoder, feature pixels.
+    pub correlation_radius: i64,
+}
+
+impl ModelConfig {
+    pub fn tiny(horizon: usize) -> Self {
+        ModelConfig {
+            preset: Preset::Tiny,
+            height: 64,
+            width: 128,
+            rgb_channels: vec![16, 24, 32, 48],
+            flow_channels: vec![8, 12, 16, 24],
+            hidden_channels: vec![16, 24, 32, 48],
+            decoder_channels: vec![16, 24, 32, 48],
+            window: 4,
+            stride: 3,
+            horizon,
+            min_depth: 0.1,
+            max_depth: 100.0,
+            correlation_radius: 1,
+        }
+    }
+
+    /// Frames spanned by the window: (window - 1) * stride + 1.
+    pub fn span(&self) -> usize {
+        (self.window - 1) * self.stride + 1
+    }
+}

@@ -1,0 +1,224 @@
+//! Sequences of frames from bags, at the model's resolution, and the training samples built
+//! from them. Training reads images, flow, camera info and /tf only; ground-truth depth is
+//! loaded only for evaluation.
+
+use super::config::ModelConfig;
+use crate::bag::{BagReader, MessageFilter};
+use crate::topics;
+use anyhow::{bail, Context, Result};
+use defnet_msgs::image::Encoding;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::tf2_msgs::TFMessage;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use tch::{Kind, Tensor};
+
+/// One camera frame at model resolution.
+#[derive(Debug)]
+pub struct Frame {
+    pub stamp_ns: i64,
+    /// 3 x H x W in [0, 1].
+    pub image: Tensor,
+    /// 2 x H x W, pixels of the model resolution: flow from the previous frame to this one, on
+    /// the previous frame's grid.
+    pub flow: Tensor,
+    /// `T_world_camera` from /tf.
+    pub pose: Isometry3<f64>,
+    /// Ground-truth depth at the bag's resolution (metres), evaluation only.
+    pub depth_gt: Option<Vec<f32>>,
+}
+
+/// A drive at model resolution.
+#[derive(Debug)]
+pub struct Sequence {
+    pub name: String,
+    pub frames: Vec<Frame>,
+    /// Intrinsics at model resolution, 3 x 3 (ROS pixel-centre convention).
+    pub k: Tensor,
+    /// Size of the bag's images (and of depth_gt).
+    pub source_size: (u32, u32),
+}
+
+/// Whether ground-truth depth may be read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DepthLabels {
+    /// Training: `/camera/depth_gt` is not even read from the bag.
+    Never,
+    Load,
+}
+
+fn pose_of(tf: &TFMessage) -> Option<Isometry3<f64>> {
+    let t = tf
+        .transforms
+        .iter()
+        .find(|t| t.child_frame_id == topics::CAMERA_FRAME)?;
+    let (p, q) = (t.transform.translation, t.transform.rotation);
+    Some(Isometry3::from_parts(
+        Translation3::new(p.x, p.y, p.z),
+        UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
+    ))
+}
+
+/// Resizes C x H x W to the model size (area-averaging when shrinking by whole factors).
+fn resize(x: &Tensor, h: i64, w: i64) -> Tensor {
+    let s = x.size();
+    let (fh, fw) = (s[1] / h, s[2] / w);
+    let x = x.unsqueeze(0);
+    let y = if s[1] == h * fh && s[2] == w * fw && fh == fw && fh > 1 {
+        x.avg_pool2d([fh, fw], [fh, fw], [0, 0], false, true, None::<i64>)
+    } else if (s[1], s[2]) == (h, w) {
+        x
+    } else {
+        x.upsample_bilinear2d([h, w], false, None, None)
+    };
+    y.squeeze_dim(0)
+}
+
+/// Loads one bag as a sequence at the model's resolution. Frames need an image, a flow field
+/// and a camera pose with the same stamp.
+pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Result<Sequence> {
+    let reader = BagReader::open(bag)?;
+    let mut wanted = vec![topics::IMAGE, topics::FLOW, topics::TF, topics::CAMERA_INFO];
+    if labels == DepthLabels::Load {
+        wanted.push(topics::DEPTH_GT);
+    }
+    let mut images: BTreeMap<i64, Image> = BTreeMap::new();
+    let mut flows: BTreeMap<i64, Image> = BTreeMap::new();
+    let mut depths: BTreeMap<i64, Image> = BTreeMap::new();
+    let mut poses: BTreeMap<i64, Isometry3<f64>> = BTreeMap::new();
+    let mut info: Option<CameraInfo> = None;
+    for msg in reader.messages(MessageFilter::all().topics(wanted.iter().copied())) {
+        let msg = msg?;
+        match msg.channel.topic.as_str() {
+            topics::IMAGE => {
+                let m: Image = msg.decode()?;
+                images.insert(m.header.stamp.as_nanos(), m);
+            }
+            topics::FLOW => {
+                let m: Image = msg.decode()?;
+                flows.insert(m.header.stamp.as_nanos(), m);
+            }
+            topics::DEPTH_GT => {
+                let m: Image = msg.decode()?;
+                depths.insert(m.header.stamp.as_nanos(), m);
+            }
+            topics::TF => {
+                let m: TFMessage = msg.decode()?;
+                if let (Some(pose), Some(t)) = (pose_of(&m), m.transforms.first()) {
+                    poses.insert(t.header.stamp.as_nanos(), pose);
+                }
+            }
+            topics::CAMERA_INFO if info.is_none() => info = Some(msg.decode()?),
+            _ => {}
+        }
+    }
+    let info = info.with_context(|| format!("{}: no {}", bag.display(), topics::CAMERA_INFO))?;
+    let (sw, sh) = (info.width, info.height);
+    let (h, w) = (cfg.height, cfg.width);
+    let (sx, sy) = (w as f64 / sw as f64, h as f64 / sh as f64);
+    let (fx, fy, cx, cy) = info.intrinsics();
+    let k = Tensor::from_slice(&[
+        (fx * sx) as f32,
+        0.0,
+        ((cx + 0.5) * sx - 0.5) as f32,
+        0.0,
+        (fy * sy) as f32,
+        ((cy + 0.5) * sy - 0.5) as f32,
+        0.0,
+        0.0,
+        1.0,
+    ])
+    .view([3, 3]);
+    let mut frames = Vec::new();
+    for (stamp, image) in &images {
+        let (Some(flow), Some(pose)) = (flows.get(stamp), poses.get(stamp)) else {
+            continue;
+        };
+        if (image.width, image.height) != (sw, sh) || (flow.width, flow.height) != (sw, sh) {
+            bail!(
+                "{}: image, flow and camera_info sizes differ at {stamp}",
+                bag.display()
+            );
+        }
+        let rgb = image.to_rgb8()?;
+        let img = Tensor::from_slice(&rgb)
+            .view([sh as i64, sw as i64, 3])
+            .permute([2, 0, 1])
+            .to_kind(Kind::Float)
+            / 255.0;
+        let f = flow.to_f32(Encoding::F32C2)?;
+        let f = Tensor::from_slice(&f)
+            .view([sh as i64, sw as i64, 2])
+            .permute([2, 0, 1]);
+        let scale = Tensor::from_slice(&[sx as f32, sy as f32]).view([2, 1, 1]);
+        let f = resize(&f.nan_to_num(0.0, 0.0, 0.0), h, w) * scale;
+        let depth_gt = match depths.get(stamp) {
+            Some(d) => Some(d.to_f32(Encoding::F32C1)?),
+            None => None,
+        };
+        frames.push(Frame {
+            stamp_ns: *stamp,
+            image: resize(&img, h, w),
+            flow: f,
+            pose: *pose,
+            depth_gt,
+        });
+    }
+    if frames.len() < 2 {
+        bail!(
+            "{}: fewer than 2 frames with image, flow and /tf",
+            bag.display()
+        );
+    }
+    let name = bag
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(Sequence {
+        name,
+        frames,
+        k,
+        source_size: (sw, sh),
+    })
+}
+
+/// Bags of a dataset folder for `split` (`train`, `val`, `test`): from `manifest.json` when
+/// there is one; otherwise every bag in the folder (or the path itself if it is one bag).
+pub fn dataset_bags(path: &Path, split: &str) -> Result<Vec<PathBuf>> {
+    let manifest = path.join("manifest.json");
+    if manifest.is_file() {
+        let m: crate::synth::Manifest = serde_json::from_str(&std::fs::read_to_string(&manifest)?)?;
+        return Ok(m
+            .sequences
+            .iter()
+            .filter(|s| s.split == split)
+            .map(|s| path.join(&s.name))
+            .collect());
+    }
+    if path.is_file() || path.join("metadata.yaml").is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut bags: Vec<PathBuf> = std::fs::read_dir(path)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("metadata.yaml").is_file() || p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    bags.sort();
+    Ok(bags)
+}
+
+/// `T_source_target` (4 x 4 tensor) mapping camera points of frame `target` into frame `source`.
+pub fn relative_pose(seq: &Sequence, source: usize, target: usize) -> Tensor {
+    let m = (seq.frames[source].pose.inverse() * seq.frames[target].pose).to_homogeneous();
+    let v: Vec<f32> = (0..4)
+        .flat_map(|r| (0..4).map(move |c| m[(r, c)] as f32))
+        .collect();
+    Tensor::from_slice(&v).view([4, 4])
+}
+
+/// Window frame indices (oldest first) ending at `t`.
+pub fn window(cfg: &ModelConfig, t: usize) -> Vec<usize> {
+    (0..cfg.window)
+        .map(|i| t - (cfg.window - 1 - i) * cfg.stride)
+        .collect()
+}

@@ -1,0 +1,529 @@
+//! The networks of DeFNet (one module per idea) and the after-the-fact Oracle.
+//!
+//! Pyramid levels are indexed 0..L from fine to coarse; level l is at 1/2^(l+1) of the input.
+
+use super::config::ModelConfig;
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn::Conv2D {
+    nn::conv2d(
+        p,
+        cin,
+        cout,
+        k,
+        nn::ConvConfig {
+            stride,
+            padding: k / 2,
+            ..Default::default()
+        },
+    )
+}
+
+/// A conv initialised to zero: added to a signal, it starts as the identity.
+fn zero_conv(p: nn::Path, cin: i64, cout: i64, k: i64) -> nn::Conv2D {
+    nn::conv2d(
+        p,
+        cin,
+        cout,
+        k,
+        nn::ConvConfig {
+            padding: k / 2,
+            ws_init: nn::Init::Const(0.0),
+            bs_init: nn::Init::Const(0.0),
+            ..Default::default()
+        },
+    )
+}
+
+fn up2(x: &Tensor) -> Tensor {
+    let s = x.size();
+    x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None)
+}
+
+fn resize(x: &Tensor, h: i64, w: i64) -> Tensor {
+    x.upsample_bilinear2d([h, w], false, None, None)
+}
+
+/// Strided conv pyramid: level l halves the resolution of level l-1.
+#[derive(Debug)]
+pub struct PyramidEncoder {
+    levels: Vec<(nn::Conv2D, nn::Conv2D)>,
+}
+
+impl PyramidEncoder {
+    pub fn new(p: nn::Path, input: i64, channels: &[i64]) -> Self {
+        let mut cin = input;
+        let levels = channels
+            .iter()
+            .enumerate()
+            .map(|(l, &c)| {
+                let block = (
+                    conv(&p / format!("l{l}a"), cin, c, 3, 2),
+                    conv(&p / format!("l{l}b"), c, c, 3, 1),
+                );
+                cin = c;
+                block
+            })
+            .collect();
+        PyramidEncoder { levels }
+    }
+
+    /// Features of every level of one frame: B x C_l x H/2^(l+1) x W/2^(l+1).
+    pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
+        let mut out = Vec::with_capacity(self.levels.len());
+        let mut h = x.shallow_clone();
+        for (a, b) in &self.levels {
+            h = b.forward(&a.forward(&h).elu()).elu();
+            out.push(h.shallow_clone());
+        }
+        out
+    }
+}
+
+/// Coarse-to-fine disparity decoder: a first disparity from the coarsest level, refined level
+/// by level with the skip features. Returns the disparity logit at full resolution.
+#[derive(Debug)]
+pub struct DepthDecoder {
+    up: Vec<nn::Conv2D>,
+    fuse: Vec<nn::Conv2D>,
+    out: nn::Conv2D,
+}
+
+impl DepthDecoder {
+    pub fn new(p: nn::Path, enc: &[i64], dec: &[i64]) -> Self {
+        let n = enc.len();
+        let mut up = Vec::new();
+        let mut fuse = Vec::new();
+        for l in (0..n).rev() {
+            let cin = if l == n - 1 { enc[l] } else { dec[l + 1] };
+            up.push(conv(&p / format!("up{l}"), cin, dec[l], 3, 1));
+            let skip = if l > 0 { enc[l - 1] } else { 0 };
+            fuse.push(conv(&p / format!("fuse{l}"), dec[l] + skip, dec[l], 3, 1));
+        }
+        DepthDecoder {
+            up,
+            fuse,
+            out: conv(&p / "disp", dec[0], 1, 3, 1),
+        }
+    }
+
+    pub fn forward(&self, feats: &[Tensor]) -> Tensor {
+        let n = feats.len();
+        let mut x = feats[n - 1].shallow_clone();
+        for (i, l) in (0..n).rev().enumerate() {
+            x = up2(&self.up[i].forward(&x).elu());
+            if l > 0 {
+                x = Tensor::cat(&[&x, &feats[l - 1]], 1);
+            }
+            x = self.fuse[i].forward(&x).elu();
+        }
+        self.out.forward(&x)
+    }
+}
+
+/// Disparity logit -> depth in metres (monodepth2's mapping of a sigmoid to [min, max] depth).
+pub fn logit_to_depth(logit: &Tensor, min_depth: f64, max_depth: f64) -> Tensor {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    (logit.sigmoid() * (max_disp - min_disp) + min_disp).reciprocal()
+}
+
+/// The after-the-fact depth network: RGB encoder + depth decoder on one frame.
+#[derive(Debug)]
+pub struct Oracle {
+    pub encoder: PyramidEncoder,
+    pub decoder: DepthDecoder,
+}
+
+impl Oracle {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Self {
+        Oracle {
+            encoder: PyramidEncoder::new(p / "rgb_encoder", 3, &cfg.rgb_channels),
+            decoder: DepthDecoder::new(
+                p / "depth_decoder",
+                &cfg.rgb_channels,
+                &cfg.decoder_channels,
+            ),
+        }
+    }
+
+    /// Disparity logit of images B x 3 x H x W (values in [0, 1]).
+    pub fn forward(&self, image: &Tensor) -> Tensor {
+        self.decoder
+            .forward(&self.encoder.forward(&normalise(image)))
+    }
+}
+
+/// Images in [0, 1] to roughly zero mean, unit range.
+pub fn normalise(image: &Tensor) -> Tensor {
+    (image - 0.45) / 0.225
+}
+
+/// Convolutional GRU cell.
+#[derive(Debug)]
+pub struct ConvGru {
+    gates: nn::Conv2D,
+    candidate: nn::Conv2D,
+    hidden: i64,
+}
+
+impl ConvGru {
+    pub fn new(p: nn::Path, input: i64, hidden: i64) -> Self {
+        ConvGru {
+            gates: conv(&p / "gates", input + hidden, 2 * hidden, 3, 1),
+            candidate: conv(&p / "cand", input + hidden, hidden, 3, 1),
+            hidden,
+        }
+    }
+
+    pub fn step(&self, x: &Tensor, h: &Tensor) -> Tensor {
+        let g = self.gates.forward(&Tensor::cat(&[x, h], 1)).sigmoid();
+        let (z, r) = (
+            g.narrow(1, 0, self.hidden),
+            g.narrow(1, self.hidden, self.hidden),
+        );
+        let n = self
+            .candidate
+            .forward(&Tensor::cat(&[x, &(&r * h)], 1))
+            .tanh();
+        (1.0 - &z) * h + z * n
+    }
+}
+
+/// Convolutional LSTM cell.
+#[derive(Debug)]
+pub struct ConvLstm {
+    gates: nn::Conv2D,
+    hidden: i64,
+}
+
+impl ConvLstm {
+    pub fn new(p: nn::Path, input: i64, hidden: i64) -> Self {
+        ConvLstm {
+            gates: conv(p, input + hidden, 4 * hidden, 3, 1),
+            hidden,
+        }
+    }
+
+    pub fn step(&self, x: &Tensor, state: &(Tensor, Tensor)) -> (Tensor, Tensor) {
+        let (h, c) = state;
+        let g = self.gates.forward(&Tensor::cat(&[x, h], 1));
+        let part = |i: i64| g.narrow(1, i * self.hidden, self.hidden);
+        let (i, f, o, cand) = (
+            part(0).sigmoid(),
+            part(1).sigmoid(),
+            part(2).sigmoid(),
+            part(3).tanh(),
+        );
+        let c = f * c + i * cand;
+        (o * c.tanh(), c)
+    }
+}
+
+/// RGB forecasting block: per level a 1x1 reduction, a ConvGRU unrolled over the window
+/// (intra-level) fed the upsampled hidden state of the coarser level (inter-level, top-down),
+/// and a 1x1 projection of [last hidden, frame t's feature] initialised to pass frame t's
+/// feature through unchanged, so the forecaster starts as Copy-Last.
+#[derive(Debug)]
+pub struct RgbForecaster {
+    reduce: Vec<nn::Conv2D>,
+    cells: Vec<ConvGru>,
+    project: Vec<nn::Conv2D>,
+    hidden: Vec<i64>,
+}
+
+impl RgbForecaster {
+    pub fn new(p: nn::Path, feat: &[i64], hidden: &[i64]) -> Self {
+        let n = feat.len();
+        let mut reduce = Vec::new();
+        let mut cells = Vec::new();
+        let mut project = Vec::new();
+        for l in 0..n {
+            reduce.push(conv(&p / format!("reduce{l}"), feat[l], hidden[l], 1, 1));
+            let top_down = if l + 1 < n { hidden[l + 1] } else { 0 };
+            cells.push(ConvGru::new(
+                &p / format!("gru{l}"),
+                hidden[l] + top_down,
+                hidden[l],
+            ));
+            let proj = conv(&p / format!("proj{l}"), hidden[l] + feat[l], feat[l], 1, 1);
+            tch::no_grad(|| {
+                let w = Tensor::zeros(
+                    [feat[l], hidden[l] + feat[l], 1, 1],
+                    (Kind::Float, p.device()),
+                );
+                w.narrow(1, hidden[l], feat[l]).copy_(
+                    &Tensor::eye(feat[l], (Kind::Float, p.device())).view([feat[l], feat[l], 1, 1]),
+                );
+                let mut ws = proj.ws.shallow_clone();
+                ws.copy_(&w);
+                if let Some(b) = &proj.bs {
+                    let mut b = b.shallow_clone();
+                    let _ = b.zero_();
+                }
+            });
+            project.push(proj);
+        }
+        RgbForecaster {
+            reduce,
+            cells,
+            project,
+            hidden: hidden.to_vec(),
+        }
+    }
+
+    /// `frames[τ][l]`: features of window frame τ (oldest first) at level l. Returns the
+    /// forecast feature of every level.
+    pub fn forward(&self, frames: &[Vec<Tensor>]) -> Vec<Tensor> {
+        let n = self.cells.len();
+        let last = &frames[frames.len() - 1];
+        let mut hidden: Vec<Option<Tensor>> = (0..n).map(|_| None).collect();
+        for feats in frames {
+            for l in (0..n).rev() {
+                let x = self.reduce[l].forward(&feats[l]).elu();
+                let s = x.size();
+                let h = hidden[l].take().unwrap_or_else(|| {
+                    Tensor::zeros([s[0], self.hidden[l], s[2], s[3]], (x.kind(), x.device()))
+                });
+                let x = match hidden.get(l + 1).and_then(|h| h.as_ref()) {
+                    Some(coarse) => Tensor::cat(&[&x, &resize(coarse, s[2], s[3])], 1),
+                    None => x,
+                };
+                hidden[l] = Some(self.cells[l].step(&x, &h));
+            }
+        }
+        (0..n)
+            .map(|l| {
+                let h = hidden[l]
+                    .as_ref()
+                    .map(|h| h.shallow_clone())
+                    .unwrap_or_else(|| last[l].zeros_like());
+                self.project[l].forward(&Tensor::cat(&[&h, &last[l]], 1))
+            })
+            .collect()
+    }
+}
+
+/// Flow forecasting block: one ConvLSTM per level over the window's flow features, then a 1x1 conv.
+#[derive(Debug)]
+pub struct FlowForecaster {
+    cells: Vec<ConvLstm>,
+    out: Vec<nn::Conv2D>,
+    channels: Vec<i64>,
+}
+
+impl FlowForecaster {
+    pub fn new(p: nn::Path, channels: &[i64]) -> Self {
+        FlowForecaster {
+            cells: channels
+                .iter()
+                .enumerate()
+                .map(|(l, &c)| ConvLstm::new(&p / format!("lstm{l}"), c, c))
+                .collect(),
+            out: channels
+                .iter()
+                .enumerate()
+                .map(|(l, &c)| conv(&p / format!("out{l}"), c, c, 1, 1))
+                .collect(),
+            channels: channels.to_vec(),
+        }
+    }
+
+    pub fn forward(&self, frames: &[Vec<Tensor>]) -> Vec<Tensor> {
+        (0..self.cells.len())
+            .map(|l| {
+                let s = frames[0][l].size();
+                let z = Tensor::zeros(
+                    [s[0], self.channels[l], s[2], s[3]],
+                    (frames[0][l].kind(), frames[0][l].device()),
+                );
+                let mut state = (z.shallow_clone(), z);
+                for f in frames {
+                    state = self.cells[l].step(&f[l], &state);
+                }
+                self.out[l].forward(&state.0)
+            })
+            .collect()
+    }
+}
+
+/// Bilinear backward warp of features by a flow field (pixels of that level).
+pub fn warp_features(x: &Tensor, flow: &Tensor) -> Tensor {
+    let s = x.size();
+    let (h, w) = (s[2], s[3]);
+    let opts = (x.kind(), x.device());
+    let u = Tensor::arange(w, opts)
+        .view([1, 1, w])
+        .expand([s[0], h, w], true);
+    let v = Tensor::arange(h, opts)
+        .view([1, h, 1])
+        .expand([s[0], h, w], true);
+    let gu = ((u + flow.select(1, 0)) * 2.0 + 1.0) / w as f64 - 1.0;
+    let gv = ((v + flow.select(1, 1)) * 2.0 + 1.0) / h as f64 - 1.0;
+    x.grid_sampler(&Tensor::stack(&[gu, gv], 3), 0, 1, false)
+}
+
+/// Local correlation (cost volume) of two feature maps within `radius`: B x (2r+1)^2 x H x W.
+pub fn local_correlation(a: &Tensor, b: &Tensor, radius: i64) -> Tensor {
+    let s = a.size();
+    let padded = b.constant_pad_nd([radius, radius, radius, radius]);
+    let mut out = Vec::new();
+    for dy in 0..=2 * radius {
+        for dx in 0..=2 * radius {
+            let shifted = padded.narrow(2, dy, s[2]).narrow(3, dx, s[3]);
+            out.push((a * shifted).mean_dim([1i64].as_slice(), true, a.kind()));
+        }
+    }
+    Tensor::cat(&out, 1)
+}
+
+/// Cascaded flow decoder: per level, coarse to fine, upsample the coarser flow (scaling the
+/// vectors), warp the last observed flow feature with it, correlate with the forecast flow
+/// feature, and regress a residual. Returns the forecast flow at full resolution (pixels).
+#[derive(Debug)]
+pub struct FlowDecoder {
+    regress: Vec<(nn::Conv2D, nn::Conv2D)>,
+    radius: i64,
+}
+
+impl FlowDecoder {
+    pub fn new(p: nn::Path, channels: &[i64], radius: i64) -> Self {
+        let corr = (2 * radius + 1) * (2 * radius + 1);
+        FlowDecoder {
+            regress: channels
+                .iter()
+                .enumerate()
+                .map(|(l, &c)| {
+                    (
+                        conv(&p / format!("r{l}a"), corr + c + 2, c, 3, 1),
+                        conv(&p / format!("r{l}b"), c, 2, 3, 1),
+                    )
+                })
+                .collect(),
+            radius,
+        }
+    }
+
+    pub fn forward(
+        &self,
+        forecast: &[Tensor],
+        last_observed: &[Tensor],
+        height: i64,
+        width: i64,
+    ) -> Tensor {
+        let n = forecast.len();
+        let mut flow: Option<Tensor> = None;
+        for l in (0..n).rev() {
+            let s = forecast[l].size();
+            let up = match &flow {
+                Some(f) => resize(f, s[2], s[3]) * 2.0,
+                None => Tensor::zeros(
+                    [s[0], 2, s[2], s[3]],
+                    (forecast[l].kind(), forecast[l].device()),
+                ),
+            };
+            let warped = warp_features(&last_observed[l], &up);
+            let corr = local_correlation(&forecast[l], &warped, self.radius);
+            let (a, b) = &self.regress[l];
+            let residual = b.forward(
+                &a.forward(&Tensor::cat(&[&corr, &forecast[l], &up], 1))
+                    .elu(),
+            );
+            flow = Some(up + residual);
+        }
+        let f = flow.unwrap_or_else(|| {
+            Tensor::zeros([1, 2, height, width], (Kind::Float, tch::Device::Cpu))
+        });
+        let scale = width as f64 / f.size()[3] as f64;
+        resize(&f, height, width) * scale
+    }
+}
+
+fn standardise(x: &Tensor) -> Tensor {
+    let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
+    let std = x.std_dim([1i64, 2, 3].as_slice(), true, true);
+    (x - mean) / (std + 1e-3)
+}
+
+/// DeFNet for one horizon: forecasting blocks, decoders and fusion. The RGB encoder is the
+/// Oracle's, shared by all horizons and frozen, so that each frame is encoded once.
+#[derive(Debug)]
+pub struct DeFNet {
+    pub flow_encoder: PyramidEncoder,
+    pub rgb_forecaster: RgbForecaster,
+    pub flow_forecaster: FlowForecaster,
+    pub depth_decoder: DepthDecoder,
+    pub flow_decoder: FlowDecoder,
+    fusion: nn::Conv2D,
+    /// Whether the flow branch is used (the no-flow ablation switches it off).
+    pub use_flow: bool,
+}
+
+/// Intermediate outputs of a forecast.
+pub struct ForecastOutput {
+    /// Fused disparity logit at full resolution, B x 1 x H x W.
+    pub logit: Tensor,
+    /// Forecast flow, B x 2 x H x W (pixels).
+    pub flow: Tensor,
+}
+
+impl DeFNet {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig, use_flow: bool) -> Self {
+        DeFNet {
+            flow_encoder: PyramidEncoder::new(p / "flow_encoder", 2, &cfg.flow_channels),
+            rgb_forecaster: RgbForecaster::new(
+                p / "rgb_forecaster",
+                &cfg.rgb_channels,
+                &cfg.hidden_channels,
+            ),
+            flow_forecaster: FlowForecaster::new(p / "flow_forecaster", &cfg.flow_channels),
+            depth_decoder: DepthDecoder::new(
+                p / "depth_decoder",
+                &cfg.rgb_channels,
+                &cfg.decoder_channels,
+            ),
+            flow_decoder: FlowDecoder::new(
+                p / "flow_decoder",
+                &cfg.flow_channels,
+                cfg.correlation_radius,
+            ),
+            // Residual fusion over [norm(disparity logit), norm(flow)], zero at the start:
+            // the fused output starts exactly as the decoder's.
+            fusion: zero_conv(p / "fusion", 3, 1, 3),
+            use_flow,
+        }
+    }
+
+    /// Flow features of one flow field (B x 2 x H x W, pixels), scaled to a unit-ish range.
+    pub fn encode_flow(&self, flow: &Tensor) -> Vec<Tensor> {
+        self.flow_encoder.forward(&(flow / 10.0))
+    }
+
+    /// Forecast from the window's RGB features and flow features (oldest first).
+    pub fn forward(
+        &self,
+        rgb: &[Vec<Tensor>],
+        flow: &[Vec<Tensor>],
+        height: i64,
+        width: i64,
+    ) -> ForecastOutput {
+        let feats = self.rgb_forecaster.forward(rgb);
+        let logit = self.depth_decoder.forward(&feats);
+        if !self.use_flow {
+            let s = logit.size();
+            return ForecastOutput {
+                logit: logit.shallow_clone(),
+                flow: Tensor::zeros([s[0], 2, s[2], s[3]], (logit.kind(), logit.device())),
+            };
+        }
+        let flow_feats = self.flow_forecaster.forward(flow);
+        let flow = self
+            .flow_decoder
+            .forward(&flow_feats, &flow[flow.len() - 1], height, width);
+        let fused = &logit
+            + self
+                .fusion
+                .forward(&Tensor::cat(&[standardise(&logit), standardise(&flow)], 1));
+        ForecastOutput { logit: fused, flow }
+    }
+}

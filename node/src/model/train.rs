@@ -1,0 +1,417 @@
+//! Self-supervised training, in the two stages of DESIGN.md: the after-the-fact Oracle, then
+//! DeFNet per horizon, warm-started from it (starting exactly as Copy-Last). Poses come from
+//! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
+
+use super::config::ModelConfig;
+use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
+use super::losses::{pyramid_photometric_loss, smoothness, LossWeights, Views};
+use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use anyhow::{Context, Result};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
+
+/// What to train.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Stage {
+    /// The after-the-fact depth network (stage 1).
+    Oracle,
+    /// DeFNet for horizon `k`, from the Oracle at `oracle` (stage 2).
+    Forecast { k: usize, oracle: PathBuf },
+}
+
+/// Training options; defaults are what the shipped weights used.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub stage: Stage,
+    pub steps: usize,
+    /// Stop after this many minutes even if `steps` are not done.
+    pub minutes: Option<f64>,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub weights: LossWeights,
+    pub automask: bool,
+    pub use_flow: bool,
+    /// Standard deviation of the additive noise on the flow input, pixels (plus 10 % of it as
+    /// a relative error), so the model cannot lean on exact rendered flow.
+    pub flow_noise: f64,
+    pub pyramid_levels: usize,
+    pub checkpoint_every: usize,
+    /// Continue from `NAME.safetensors` and its step count, if present.
+    pub resume: bool,
+}
+
+impl TrainOptions {
+    pub fn new(stage: Stage) -> Self {
+        let lr = if stage == Stage::Oracle { 5e-4 } else { 1e-4 };
+        TrainOptions {
+            stage,
+            steps: 2000,
+            minutes: None,
+            batch: 8,
+            lr,
+            seed: 0,
+            weights: LossWeights::monodepth2(),
+            automask: true,
+            use_flow: true,
+            flow_noise: 0.5,
+            pyramid_levels: 3,
+            checkpoint_every: 200,
+            resume: false,
+        }
+    }
+}
+
+/// What is saved beside the weights (`NAME.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub config: ModelConfig,
+    pub options: TrainOptions,
+    pub step: usize,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+    pub last_loss: f64,
+}
+
+/// One logged training step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LogLine {
+    pub step: usize,
+    pub seconds: f64,
+    pub loss: f64,
+    pub photometric: f64,
+    pub smoothness: f64,
+    pub automask_kept: f64,
+}
+
+fn stack(ts: &[&Tensor]) -> Tensor {
+    Tensor::stack(ts, 0)
+}
+
+/// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses.
+fn view_synthesis_loss(
+    seqs: &[Sequence],
+    batch: &[(usize, usize, [usize; 2])],
+    logit: &Tensor,
+    opt: &TrainOptions,
+    cfg: &ModelConfig,
+) -> (Tensor, [f64; 3]) {
+    let target = stack(
+        &batch
+            .iter()
+            .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+            .collect::<Vec<_>>(),
+    );
+    let sources: Vec<Tensor> = (0..2)
+        .map(|i| {
+            stack(
+                &batch
+                    .iter()
+                    .map(|(s, _, src)| &seqs[*s].frames[src[i]].image)
+                    .collect::<Vec<_>>(),
+            )
+        })
+        .collect();
+    let poses: Vec<Tensor> = (0..2)
+        .map(|i| {
+            Tensor::stack(
+                &batch
+                    .iter()
+                    .map(|(s, t, src)| relative_pose(&seqs[*s], src[i], *t))
+                    .collect::<Vec<_>>(),
+                0,
+            )
+        })
+        .collect();
+    let k = stack(
+        &batch
+            .iter()
+            .map(|(s, _, _)| &seqs[*s].k)
+            .collect::<Vec<_>>(),
+    );
+    let depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
+    let views = Views {
+        target: &target,
+        sources: &sources,
+        t_source_target: &poses,
+        k: &k,
+    };
+    let (photo, mask) = pyramid_photometric_loss(
+        &views,
+        &depth,
+        opt.pyramid_levels,
+        &opt.weights,
+        opt.automask,
+    );
+    let smooth = smoothness(&logit.sigmoid(), &target);
+    // Keeps the sigmoid out of saturation early on (FACTS.md).
+    let reg = logit.mean(Kind::Float).square() * 1e-2;
+    let loss = &photo + &smooth * opt.weights.smoothness + reg;
+    let kept = mask.mean(Kind::Float).double_value(&[]);
+    (
+        loss,
+        [photo.double_value(&[]), smooth.double_value(&[]), kept],
+    )
+}
+
+fn noisy_flow(flow: &Tensor, sigma: f64) -> Tensor {
+    if sigma <= 0.0 {
+        return flow.shallow_clone();
+    }
+    flow * (1.0 + flow.randn_like() * (0.1 * sigma.min(1.0))) + flow.randn_like() * sigma
+}
+
+/// Copies the variables of `src` whose names exist in `dst`; returns how many.
+pub fn copy_matching(dst: &nn::VarStore, src: &nn::VarStore) -> usize {
+    let src_vars = src.variables();
+    let mut n = 0;
+    tch::no_grad(|| {
+        for (name, mut v) in dst.variables() {
+            if let Some(s) = src_vars.get(&name) {
+                if s.size() == v.size() {
+                    v.copy_(s);
+                    n += 1;
+                }
+            }
+        }
+    });
+    n
+}
+
+/// Loads an Oracle (weights + config) from `path` (`NAME.safetensors`, config in `NAME.json`).
+pub fn load_oracle(path: &Path) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
+    let cfg = load_checkpoint(path)?.config;
+    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let oracle = Oracle::new(&vs.root(), &cfg);
+    vs.load(path)
+        .with_context(|| format!("loading {}", path.display()))?;
+    vs.freeze();
+    Ok((vs, oracle, cfg))
+}
+
+/// The JSON saved beside weights at `path`.
+pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
+    let json = path.with_extension("json");
+    serde_json::from_str(
+        &std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?,
+    )
+    .with_context(|| format!("parsing {}", json.display()))
+}
+
+/// Trains on the `train` split of `data` and writes `out/NAME.{safetensors,json,log.jsonl}`.
+pub fn train(
+    data: &Path,
+    out: &Path,
+    name: &str,
+    opt: &TrainOptions,
+    progress: &indicatif::ProgressBar,
+) -> Result<Checkpoint> {
+    tch::manual_seed(opt.seed as i64);
+    let mut rng = ChaCha8Rng::seed_from_u64(opt.seed);
+    std::fs::create_dir_all(out)?;
+    let (oracle_vs, oracle, cfg) = match &opt.stage {
+        Stage::Oracle => {
+            let vs = nn::VarStore::new(tch::Device::Cpu);
+            let cfg = ModelConfig::tiny(0);
+            let o = Oracle::new(&vs.root(), &cfg);
+            (vs, o, cfg)
+        }
+        Stage::Forecast { k, oracle } => {
+            let (vs, o, mut cfg) = load_oracle(oracle)?;
+            cfg.horizon = *k;
+            (vs, o, cfg)
+        }
+    };
+    let bags = dataset_bags(data, "train")?;
+    anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
+    let seqs: Vec<Sequence> = bags
+        .iter()
+        .map(|b| load_sequence(b, &cfg, DepthLabels::Never))
+        .collect::<Result<_>>()?;
+    // (sequence, target, [source, source]) candidates.
+    let k = cfg.horizon;
+    let mut candidates = Vec::new();
+    for (si, s) in seqs.iter().enumerate() {
+        let n = s.frames.len();
+        let first = if k == 0 { 1 } else { cfg.span() - 1 };
+        for t in first..n {
+            let target = t + k;
+            if target + 1 < n {
+                candidates.push((si, t, target));
+            }
+        }
+    }
+    anyhow::ensure!(
+        !candidates.is_empty(),
+        "sequences too short for horizon {k}"
+    );
+
+    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let defnet = match &opt.stage {
+        Stage::Oracle => None,
+        Stage::Forecast { .. } => {
+            let d = DeFNet::new(&vs.root(), &cfg, opt.use_flow);
+            // Warm start: the Oracle's decoder (its encoder stays shared and frozen).
+            let copied = copy_matching(&vs, &oracle_vs);
+            tracing::info!(copied, "warm-started DeFNet from the Oracle");
+            Some(d)
+        }
+    };
+    let mut oracle_vs = oracle_vs;
+    let trained_vs: &mut nn::VarStore = if defnet.is_some() {
+        &mut vs
+    } else {
+        &mut oracle_vs
+    };
+    let weights_path = out.join(format!("{name}.safetensors"));
+    let mut first_step = 1;
+    if opt.resume && weights_path.exists() {
+        let c = load_checkpoint(&weights_path)?;
+        trained_vs.load(&weights_path)?;
+        first_step = c.step + 1;
+        // Adam's moments are not saved: they restart from zero.
+        tracing::info!(step = c.step, "resuming from checkpoint");
+    }
+    let trained_vs: &nn::VarStore = trained_vs;
+    let mut optimizer = nn::Adam::default().build(trained_vs, opt.lr)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(opt.resume)
+        .write(true)
+        .truncate(!opt.resume)
+        .open(out.join(format!("{name}.log.jsonl")))?;
+    let started = std::time::Instant::now();
+    let mut last = 0.0;
+    let mut done = first_step - 1;
+    progress.set_length(opt.steps as u64);
+    for step in first_step..=opt.steps {
+        if opt
+            .minutes
+            .is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0)
+        {
+            break;
+        }
+        let batch: Vec<(usize, usize, [usize; 2])> = (0..opt.batch)
+            .map(|_| {
+                let (s, t, target) = candidates[rng.random_range(0..candidates.len())];
+                (s, if k == 0 { target } else { t }, [target - 1, target + 1])
+            })
+            .collect();
+        let (loss, terms) = match &defnet {
+            None => {
+                let img = stack(
+                    &batch
+                        .iter()
+                        .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+                        .collect::<Vec<_>>(),
+                );
+                let logit = oracle.forward(&img);
+                let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
+                view_synthesis_loss(&seqs, &b, &logit, opt, &cfg)
+            }
+            Some(net) => {
+                let idx: Vec<Vec<usize>> = batch.iter().map(|(_, t, _)| window(&cfg, *t)).collect();
+                let rgb: Vec<Vec<Tensor>> = (0..cfg.window)
+                    .map(|w| {
+                        let img = stack(
+                            &batch
+                                .iter()
+                                .zip(&idx)
+                                .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].image)
+                                .collect::<Vec<_>>(),
+                        );
+                        tch::no_grad(|| oracle.encoder.forward(&normalise(&img)))
+                    })
+                    .collect();
+                let flow: Vec<Vec<Tensor>> = (0..cfg.window)
+                    .map(|w| {
+                        let f = stack(
+                            &batch
+                                .iter()
+                                .zip(&idx)
+                                .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].flow)
+                                .collect::<Vec<_>>(),
+                        );
+                        net.encode_flow(&noisy_flow(&f, opt.flow_noise))
+                    })
+                    .collect();
+                let out = net.forward(&rgb, &flow, cfg.height, cfg.width);
+                let b: Vec<(usize, usize, [usize; 2])> =
+                    batch.iter().map(|(s, t, src)| (*s, t + k, *src)).collect();
+                view_synthesis_loss(&seqs, &b, &out.logit, opt, &cfg)
+            }
+        };
+        // Cosine decay to a tenth over the budget (steps or minutes, whichever ends first), and
+        // clipped gradients: without both, Adam at 5e-4 diverged late in an Oracle run.
+        let frac = (step as f64 / opt.steps as f64)
+            .max(
+                opt.minutes
+                    .map_or(0.0, |m| started.elapsed().as_secs_f64() / (m * 60.0)),
+            )
+            .min(1.0);
+        optimizer.set_lr(opt.lr * (0.1 + 0.45 * (1.0 + (std::f64::consts::PI * frac).cos())));
+        optimizer.backward_step_clip_norm(&loss, 1.0);
+        last = loss.double_value(&[]);
+        done = step;
+        let secs = started.elapsed().as_secs_f64();
+        let line = LogLine {
+            step,
+            seconds: secs,
+            loss: last,
+            photometric: terms[0],
+            smoothness: terms[1],
+            automask_kept: terms[2],
+        };
+        writeln!(log, "{}", serde_json::to_string(&line)?)?;
+        progress.set_position(step as u64);
+        progress.set_message(format!(
+            "loss {last:.4} photo {:.4} smooth {:.3} kept {:.2} {:.1} samples/s",
+            terms[0],
+            terms[1],
+            terms[2],
+            (step * opt.batch) as f64 / secs
+        ));
+        if step % opt.checkpoint_every == 0 || step == opt.steps {
+            save(trained_vs, &weights_path, &cfg, opt, step, secs, last)?;
+        }
+    }
+    let secs = started.elapsed().as_secs_f64();
+    let c = save(trained_vs, &weights_path, &cfg, opt, done, secs, last)?;
+    let losses: Vec<f64> = std::fs::read_to_string(out.join(format!("{name}.log.jsonl")))?
+        .lines()
+        .filter_map(|l| serde_json::from_str::<LogLine>(l).ok())
+        .map(|l| l.loss)
+        .collect();
+    crate::viz::loss_curve(&losses, 50, &out.join(format!("{name}.loss.png")))?;
+    progress.finish_and_clear();
+    Ok(c)
+}
+
+fn save(
+    vs: &nn::VarStore,
+    path: &Path,
+    cfg: &ModelConfig,
+    opt: &TrainOptions,
+    step: usize,
+    secs: f64,
+    loss: f64,
+) -> Result<Checkpoint> {
+    vs.save(path)?;
+    let c = Checkpoint {
+        config: cfg.clone(),
+        options: opt.clone(),
+        step,
+        seconds: secs,
+        samples_per_second: (step * opt.batch) as f64 / secs.max(1e-9),
+        last_loss: loss,
+    };
+    std::fs::write(
+        path.with_extension("json"),
+        serde_json::to_string_pretty(&c)?,
+    )?;
+    Ok(c)
+}

@@ -1,0 +1,231 @@
+//! The training and evaluation machinery, a few steps only: trains on a bag without ground
+//! truth depth, DeFNet starts exactly as Copy-Last, eval produces the documented table.
+
+mod common;
+
+use common::defnet;
+use defnet::bag::{BagReader, BagWriter, MessageFilter, QosProfile};
+use defnet::model::config::ModelConfig;
+use defnet::model::nets::{normalise, DeFNet, Oracle};
+use defnet::model::train::copy_matching;
+use defnet::synth::{write_dataset, write_sequence, SynthParams};
+use defnet::topics;
+use std::path::Path;
+use tch::{nn, Kind, Tensor};
+
+const TINY: SynthParams = SynthParams {
+    width: 64,
+    height: 32,
+    fps: 10.0,
+    frames: 24,
+    camera_height: 1.65,
+    stops: true,
+};
+
+/// Copies a bag without its ground-truth depth topic.
+fn without_depth(src: &Path, dst: &Path) {
+    let mut out = BagWriter::create(dst).unwrap();
+    for m in BagReader::open(src).unwrap().messages(MessageFilter::all()) {
+        let m = m.unwrap();
+        if m.channel.topic == topics::DEPTH_GT {
+            continue;
+        }
+        let ty = defnet_msgs::all_types()
+            .iter()
+            .find(|t| t.ros_name() == m.channel.schema_name)
+            .unwrap();
+        let id = out
+            .add_topic(&m.channel.topic, ty, QosProfile::sensor_data())
+            .unwrap();
+        out.write_cdr(id, m.log_time, m.publish_time, &m.data)
+            .unwrap();
+    }
+    out.finish().unwrap();
+}
+
+#[test]
+fn forecaster_starts_exactly_as_copy_last() {
+    tch::manual_seed(3);
+    let cfg = ModelConfig::tiny(5);
+    let ovs = nn::VarStore::new(tch::Device::Cpu);
+    let oracle = Oracle::new(&ovs.root(), &cfg);
+    let vs = nn::VarStore::new(tch::Device::Cpu);
+    let net = DeFNet::new(&vs.root(), &cfg, true);
+    assert!(copy_matching(&vs, &ovs) > 0);
+    let frames: Vec<Tensor> = (0..4)
+        .map(|_| Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu)))
+        .collect();
+    let flows: Vec<Tensor> = (0..4)
+        .map(|_| Tensor::randn([1, 2, 64, 128], (Kind::Float, tch::Device::Cpu)) * 3.0)
+        .collect();
+    let rgb: Vec<Vec<Tensor>> = frames
+        .iter()
+        .map(|f| oracle.encoder.forward(&normalise(f)))
+        .collect();
+    let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
+    let out = net.forward(&rgb, &fl, 64, 128);
+    let copy_last = oracle.forward(&frames[3]);
+    let diff = (out.logit - copy_last).abs().max().double_value(&[]);
+    assert!(diff < 1e-5, "forecast differs from Copy-Last by {diff}");
+}
+
+#[test]
+fn train_without_depth_labels_then_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let with_depth = dir.path().join("with_depth");
+    write_sequence(&TINY, 4, &with_depth, || {}).unwrap();
+    let train_bag = dir.path().join("no_depth");
+    without_depth(&with_depth, &train_bag);
+    assert!(BagReader::open(&train_bag)
+        .unwrap()
+        .messages(MessageFilter::all())
+        .all(|m| m.unwrap().channel.topic != topics::DEPTH_GT));
+    let models = dir.path().join("models");
+    let out = defnet()
+        .args(["train", "--data"])
+        .arg(&train_bag)
+        .arg("--out")
+        .arg(&models)
+        .args([
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--horizons",
+            "5",
+            "--seed",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in [
+        "oracle.safetensors",
+        "oracle.json",
+        "oracle.log.jsonl",
+        "oracle.loss.png",
+        "defnet_k5.safetensors",
+        "defnet_k5.json",
+    ] {
+        assert!(models.join(f).is_file(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(models.join("defnet_k5.log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 3);
+
+    // Evaluate on a small dataset with ground truth (its test split, or every bag).
+    let data = dir.path().join("data");
+    write_dataset(&TINY, 77, 2, &data, || {}).unwrap();
+    let eval_on = data.join("seq_0000");
+    let json = dir.path().join("eval.json");
+    let viz = dir.path().join("viz");
+    let out = defnet()
+        .args(["eval", "--data"])
+        .arg(&eval_on)
+        .arg("--weights")
+        .arg(&models)
+        .arg("--json")
+        .arg(&json)
+        .arg("--viz")
+        .arg(&viz)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.contains("| defnet |") && text.contains("| copy_last |"),
+        "{text}"
+    );
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for scale in ["median", "metric"] {
+        for method in ["defnet", "copy_last", "oracle", "cv_warp"] {
+            let m = &table[scale]["k5"][method];
+            for key in ["a1", "a2", "a3", "abs_rel", "sq_rel", "rmse", "rmse_log"] {
+                assert!(
+                    m[key].as_f64().is_some_and(f64::is_finite),
+                    "{scale}/{method}/{key}: {table}"
+                );
+            }
+        }
+    }
+    assert!(
+        std::fs::read_dir(&viz).unwrap().count() > 0,
+        "no PNG strips"
+    );
+    // Median scaling cannot make the oracle worse than its metric-scale self by much, and a1 is a fraction.
+    assert!((0.0..=1.0).contains(&table["median"]["k5"]["oracle"]["a1"].as_f64().unwrap()));
+}
+
+#[test]
+fn streaming_forecaster_equals_full_window_recompute() {
+    use defnet::model::forecaster::{Forecaster, Precision};
+    tch::manual_seed(5);
+    let cfg = ModelConfig::tiny(0);
+    let mut f = Forecaster::untrained(&cfg, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
+    let frames: Vec<(Tensor, Tensor)> = (0..13)
+        .map(|_| {
+            (
+                Tensor::rand([3, 64, 128], (Kind::Float, tch::Device::Cpu)),
+                Tensor::randn([2, 64, 128], (Kind::Float, tch::Device::Cpu)),
+            )
+        })
+        .collect();
+    let mut last = Vec::new();
+    for (i, (img, flow)) in frames.iter().enumerate() {
+        last = f.push(img, flow);
+        // The first complete window (10 frames) is at index 9.
+        assert_eq!(last.len(), if i >= 9 { 2 } else { 0 }, "frame {i}");
+    }
+    let window: Vec<(Tensor, Tensor)> = [3usize, 6, 9, 12]
+        .iter()
+        .map(|&j| (frames[j].0.shallow_clone(), frames[j].1.shallow_clone()))
+        .collect();
+    let full = f.forecast_window(&window);
+    for (a, b) in last.iter().zip(&full) {
+        assert_eq!(a.k, b.k);
+        assert_eq!(a.depth.size(), vec![64, 128]);
+        let diff = (&a.depth - &b.depth).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "k={}: {diff}", a.k);
+    }
+    f.reset();
+    assert!(f.push(&frames[0].0, &frames[0].1).is_empty());
+    assert!(Forecaster::untrained(&cfg, &[5], tch::Device::Cpu, Precision::F16).is_err());
+}
+
+#[test]
+fn shipped_weights_forecast_the_bundled_drive() {
+    use defnet::model::data::{load_sequence, DepthLabels};
+    use defnet::model::forecaster::{Forecaster, Precision};
+    let models = common::repo().join("models");
+    let mut f = Forecaster::load(&models, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
+    let seq = load_sequence(
+        &common::repo().join("bags/sample"),
+        &f.config,
+        DepthLabels::Never,
+    )
+    .unwrap();
+    let mut forecasts = 0;
+    for frame in &seq.frames[..16] {
+        for out in f.push(&frame.image, &frame.flow) {
+            let (lo, hi) = (
+                out.depth.min().double_value(&[]),
+                out.depth.max().double_value(&[]),
+            );
+            assert!(
+                lo >= 0.09 && hi <= 100.1 && lo < hi,
+                "k={}: depth range {lo}..{hi}",
+                out.k
+            );
+            forecasts += 1;
+        }
+    }
+    assert_eq!(forecasts, 2 * (16 - 9));
+}
