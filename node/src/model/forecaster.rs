@@ -5,8 +5,8 @@
 use super::config::ModelConfig;
 use super::eval::load_forecaster_on;
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
-use super::train::load_checkpoint;
-use anyhow::{bail, Context, Result};
+use super::train::load_oracle_on;
+use anyhow::{bail, Result};
 use std::collections::VecDeque;
 use std::path::Path;
 use tch::{nn, Device, Kind, Tensor};
@@ -72,19 +72,11 @@ impl Forecaster {
         device: Device,
         precision: Precision,
     ) -> Result<Self> {
-        if precision == Precision::F16 && !device.is_cuda() {
-            bail!("f16 inference needs CUDA (use f32 or bf16 on the CPU)");
-        }
-        let oracle_path = dir.join("oracle.safetensors");
-        let config = load_checkpoint(&oracle_path)?.config;
-        let mut ovs = nn::VarStore::new(device);
-        let oracle = Oracle::new(&ovs.root(), &config);
-        ovs.load(&oracle_path)
-            .with_context(|| format!("loading {}", oracle_path.display()))?;
-        ovs.freeze();
+        check_precision(device, precision)?;
+        let (ovs, oracle, config) = load_oracle_on(&dir.join("oracle.safetensors"), device)?;
         let mut heads = Vec::new();
         for &k in horizons {
-            let (mut vs, net, cfg) =
+            let (vs, net, cfg) =
                 load_forecaster_on(&dir.join(format!("defnet_k{k}.safetensors")), device)?;
             if (cfg.height, cfg.width) != (config.height, config.width) {
                 bail!(
@@ -95,19 +87,11 @@ impl Forecaster {
                     config.height
                 );
             }
-            cast(&mut vs, precision);
             heads.push(Head { k, net, _vs: vs });
         }
-        cast(&mut ovs, precision);
-        Ok(Forecaster {
-            config,
-            device,
-            precision,
-            oracle,
-            _oracle_vs: ovs,
-            heads,
-            cache: VecDeque::new(),
-        })
+        Ok(Self::assemble(
+            config, device, precision, oracle, ovs, heads,
+        ))
     }
 
     /// A forecaster with freshly initialised (untrained) weights, e.g. for benchmarks at sizes
@@ -118,35 +102,55 @@ impl Forecaster {
         device: Device,
         precision: Precision,
     ) -> Result<Self> {
-        if precision == Precision::F16 && !device.is_cuda() {
-            bail!("f16 inference needs CUDA (use f32 or bf16 on the CPU)");
-        }
-        let mut ovs = nn::VarStore::new(device);
+        check_precision(device, precision)?;
+        let ovs = nn::VarStore::new(device);
         let oracle = Oracle::new(&ovs.root(), config);
-        let mut heads = Vec::new();
-        for &k in horizons {
-            let mut vs = nn::VarStore::new(device);
-            let net = DeFNet::new(
-                &vs.root(),
-                &ModelConfig {
-                    horizon: k,
-                    ..config.clone()
-                },
-                true,
-            );
-            cast(&mut vs, precision);
-            heads.push(Head { k, net, _vs: vs });
-        }
+        let heads = horizons
+            .iter()
+            .map(|&k| {
+                let vs = nn::VarStore::new(device);
+                let net = DeFNet::new(
+                    &vs.root(),
+                    &ModelConfig {
+                        horizon: k,
+                        ..config.clone()
+                    },
+                    true,
+                );
+                Head { k, net, _vs: vs }
+            })
+            .collect();
+        Ok(Self::assemble(
+            config.clone(),
+            device,
+            precision,
+            oracle,
+            ovs,
+            heads,
+        ))
+    }
+
+    fn assemble(
+        config: ModelConfig,
+        device: Device,
+        precision: Precision,
+        oracle: Oracle,
+        mut ovs: nn::VarStore,
+        mut heads: Vec<Head>,
+    ) -> Self {
         cast(&mut ovs, precision);
-        Ok(Forecaster {
-            config: config.clone(),
+        for h in &mut heads {
+            cast(&mut h._vs, precision);
+        }
+        Forecaster {
+            config,
             device,
             precision,
             oracle,
             _oracle_vs: ovs,
             heads,
             cache: VecDeque::new(),
-        })
+        }
     }
 
     /// Horizons served, frames.
@@ -232,6 +236,13 @@ impl Forecaster {
             self.forecast(&encoded.iter().collect::<Vec<_>>())
         })
     }
+}
+
+fn check_precision(device: Device, precision: Precision) -> Result<()> {
+    if precision == Precision::F16 && !device.is_cuda() {
+        bail!("f16 inference needs CUDA (use f32 or bf16 on the CPU)");
+    }
+    Ok(())
 }
 
 fn cast(vs: &mut nn::VarStore, precision: Precision) {

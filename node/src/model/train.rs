@@ -182,15 +182,24 @@ pub fn copy_matching(dst: &nn::VarStore, src: &nn::VarStore) -> usize {
     n
 }
 
-/// Loads an Oracle (weights + config) from `path` (`NAME.safetensors`, config in `NAME.json`).
-pub fn load_oracle(path: &Path) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
+/// Loads an Oracle (weights + config) from `path` (`NAME.safetensors`, config in `NAME.json`)
+/// onto `device`, frozen.
+pub fn load_oracle_on(
+    path: &Path,
+    device: tch::Device,
+) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
     let cfg = load_checkpoint(path)?.config;
-    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     let oracle = Oracle::new(&vs.root(), &cfg);
     vs.load(path)
         .with_context(|| format!("loading {}", path.display()))?;
     vs.freeze();
     Ok((vs, oracle, cfg))
+}
+
+/// [`load_oracle_on`] the CPU.
+pub fn load_oracle(path: &Path) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
+    load_oracle_on(path, tch::Device::Cpu)
 }
 
 /// The JSON saved beside weights at `path`.
