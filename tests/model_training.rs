@@ -229,3 +229,25 @@ fn shipped_weights_forecast_the_bundled_drive() {
     }
     assert_eq!(forecasts, 2 * (16 - 9));
 }
+
+#[test]
+fn bf16_forecasts_match_f32_on_the_cpu() {
+    use defnet::model::forecaster::{Forecaster, Precision};
+    let cfg = ModelConfig::tiny(0);
+    let run = |precision| {
+        tch::manual_seed(11);
+        let mut f = Forecaster::untrained(&cfg, &[5], tch::Device::Cpu, precision).unwrap();
+        tch::manual_seed(12);
+        let mut out = Vec::new();
+        for _ in 0..10 {
+            let img = Tensor::rand([3, 64, 128], (Kind::Float, tch::Device::Cpu));
+            let flow = Tensor::randn([2, 64, 128], (Kind::Float, tch::Device::Cpu));
+            out = f.push(&img, &flow);
+        }
+        out.remove(0).depth
+    };
+    let (a, b) = (run(Precision::F32), run(Precision::Bf16));
+    assert_eq!(b.kind(), Kind::Float);
+    let rel = ((&a - &b).abs() / &a).mean(Kind::Float).double_value(&[]);
+    assert!(rel < 0.05, "bf16 differs from f32 by {rel} on average");
+}

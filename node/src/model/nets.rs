@@ -440,7 +440,7 @@ impl FlowDecoder {
 }
 
 fn standardise(x: &Tensor) -> Tensor {
-    let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
+    let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, x.kind());
     let std = x.std_dim([1i64, 2, 3].as_slice(), true, true);
     (x - mean) / (std + 1e-3)
 }
