@@ -233,16 +233,21 @@ fn shipped_weights_forecast_the_bundled_drive() {
 #[test]
 fn bf16_forecasts_match_f32_on_the_cpu() {
     use defnet::model::forecaster::{Forecaster, Precision};
-    let cfg = ModelConfig::tiny(0);
+    // Shipped weights and synthetic inputs: nothing depends on the global RNG, which tests
+    // running in parallel share.
+    let models = common::repo().join("models");
     let run = |precision| {
-        tch::manual_seed(11);
-        let mut f = Forecaster::untrained(&cfg, &[5], tch::Device::Cpu, precision).unwrap();
-        tch::manual_seed(12);
+        let mut f = Forecaster::load(&models, &[5], tch::Device::Cpu, precision).unwrap();
         let mut out = Vec::new();
-        for _ in 0..10 {
-            let img = Tensor::rand([3, 64, 128], (Kind::Float, tch::Device::Cpu));
-            let flow = Tensor::randn([2, 64, 128], (Kind::Float, tch::Device::Cpu));
-            out = f.push(&img, &flow);
+        for i in 0..10 {
+            let img = ((Tensor::arange(3 * 64 * 128, (Kind::Float, tch::Device::Cpu))
+                * (0.01 + 0.001 * i as f64))
+                .sin()
+                + 1.0)
+                / 2.0;
+            let flow =
+                Tensor::ones([2, 64, 128], (Kind::Float, tch::Device::Cpu)) * (0.5 * i as f64);
+            out = f.push(&img.view([3, 64, 128]), &flow);
         }
         out.remove(0).depth
     };
