@@ -12,6 +12,9 @@
 pub mod arbitrary;
 pub mod cdr;
 pub mod image;
+#[cfg(feature = "ipc")]
+pub mod ipc;
+pub mod planning;
 pub mod schema;
 
 pub mod builtin_interfaces;

@@ -6,6 +6,10 @@
 pub mod bag;
 pub mod bench;
 pub mod model;
+pub mod pipeline;
+pub mod probe;
+pub mod replay;
+pub mod ros;
 pub mod synth;
 pub mod topics;
 pub mod torch_info;

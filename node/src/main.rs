@@ -38,6 +38,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Run the ROS 2 node: image, flow and camera_info in over DDS; forecasts out over DDS
+    /// and iceoryx2.
+    Node(NodeArgs),
+    /// Print forecasts as a planner uses them: nearest obstacle in a corridor, time to
+    /// collision.
+    Probe(ProbeArgs),
+    /// Replay a bag through the node's pipeline (no DDS) into an output bag; optionally
+    /// compare its forecasts with a golden bag and exit non-zero on regression.
+    Replay(ReplayArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -105,6 +114,164 @@ fn bench_model(
         }
     }
     Ok(())
+}
+
+#[derive(Args)]
+struct NodeArgs {
+    /// ROS 2 params file.
+    #[arg(long, default_value = "launch-configs/live.yaml")]
+    params: PathBuf,
+    /// Record every input and output to this bag (finalised on SIGINT/SIGTERM).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Print every parameter with its value (defaults filled in) as a params file, and exit.
+    #[arg(long)]
+    print_params: bool,
+}
+
+fn node(args: NodeArgs) -> Result<()> {
+    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    if args.print_params {
+        let body = serde_yaml_ng::to_value(&params)?;
+        let doc = serde_json::json!({ params.node_name.clone(): { "ros__parameters": body } });
+        print!("{}", serde_yaml_ng::to_string(&doc)?);
+        return Ok(());
+    }
+    defnet::ros::node::run(
+        params,
+        defnet::ros::node::RunOptions {
+            record: args.record,
+            duration: args.duration.map(std::time::Duration::from_secs_f64),
+        },
+    )
+}
+
+#[derive(Args)]
+struct ProbeArgs {
+    /// Transport to listen on.
+    #[arg(long, value_enum, default_value = "ipc")]
+    source: defnet::probe::Source,
+    /// Horizon, frames.
+    #[arg(long, default_value_t = 5)]
+    k: usize,
+    /// The node's params file (topic names, QoS, discovery, iceoryx2 settings).
+    #[arg(long, default_value = "launch-configs/live.yaml")]
+    params: PathBuf,
+    /// Corridor width, metres.
+    #[arg(long, default_value_t = 2.0)]
+    corridor_width: f64,
+    /// Camera height above the ground, metres.
+    #[arg(long, default_value_t = 1.65)]
+    camera_height: f64,
+    /// Stop after this many forecasts.
+    #[arg(long)]
+    count: Option<usize>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    timeout: Option<f64>,
+    /// Print JSON lines instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn probe(args: ProbeArgs) -> Result<()> {
+    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    let corridor = defnet_msgs::planning::Corridor {
+        width_m: args.corridor_width,
+        camera_height_m: args.camera_height,
+        ..Default::default()
+    };
+    let json = args.json;
+    let n = defnet::probe::probe(
+        args.source,
+        args.k,
+        &params,
+        &corridor,
+        args.count,
+        args.timeout.map(std::time::Duration::from_secs_f64),
+        &mut |line| {
+            if json {
+                println!("{}", serde_json::to_string(line).unwrap_or_default());
+            } else {
+                println!("{line}");
+            }
+        },
+    )?;
+    tracing::info!(forecasts = n, "probe done");
+    Ok(())
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// Input bag (folder or .mcap) with image, flow and camera_info topics.
+    bag: PathBuf,
+    /// ROS 2 params file of the node.
+    #[arg(long, default_value = "launch-configs/replay.yaml")]
+    params: PathBuf,
+    /// Output bag: the input topics plus forecasts and diagnostics.
+    #[arg(long)]
+    out: PathBuf,
+    /// Feed at this multiple of the recorded rate (default: as fast as possible).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Write only the node's outputs, not a copy of the input topics.
+    #[arg(long)]
+    outputs_only: bool,
+    /// Golden output bag to compare the forecasts with.
+    #[arg(long)]
+    compare: Option<PathBuf>,
+    /// Absolute tolerance of --compare, metres.
+    #[arg(long, default_value_t = defnet::replay::compare::Tolerance::default().abs)]
+    tolerance: f64,
+    /// Relative tolerance of --compare.
+    #[arg(long, default_value_t = defnet::replay::compare::Tolerance::default().rel)]
+    rel_tolerance: f64,
+    /// Write the summary (and comparison) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn replay(args: ReplayArgs) -> Result<bool> {
+    use defnet::replay::{compare, replay, ReplayOptions};
+    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    if let Some(r) = args.rate {
+        anyhow::ensure!(r > 0.0, "--rate must be > 0");
+    }
+    let summary = replay(
+        &args.bag,
+        &params,
+        &ReplayOptions {
+            out: args.out.clone(),
+            rate: args.rate,
+            outputs_only: args.outputs_only,
+        },
+    )?;
+    print!("{}", summary.text());
+    let mut ok = true;
+    let mut comparison = None;
+    if let Some(expected) = &args.compare {
+        let tol = compare::Tolerance {
+            abs: args.tolerance,
+            rel: args.rel_tolerance,
+        };
+        let prefixes = [
+            params.topics.depth_prefix.as_str(),
+            params.topics.forecast_prefix.as_str(),
+        ];
+        let c = compare::compare(&args.out, expected, &prefixes, tol)?;
+        print!("{}", c.text());
+        ok = c.ok();
+        comparison = Some(c);
+    }
+    if let Some(path) = &args.json {
+        let v = serde_json::json!({"summary": summary, "comparison": comparison});
+        std::fs::write(path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(ok)
 }
 
 #[derive(Args)]
@@ -422,6 +589,13 @@ fn main() -> Result<()> {
         Command::Synth(args) => synth(args)?,
         Command::Train(args) => train(args)?,
         Command::Eval(args) => eval(args)?,
+        Command::Node(args) => node(args)?,
+        Command::Probe(args) => probe(args)?,
+        Command::Replay(args) => {
+            if !replay(args)? {
+                std::process::exit(1);
+            }
+        }
         Command::PlotLoss { log, out } => {
             let text = std::fs::read_to_string(&log)
                 .with_context(|| format!("reading {}", log.display()))?;

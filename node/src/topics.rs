@@ -16,6 +16,13 @@ pub const DEPTH_GT: &str = "/camera/depth_gt";
 /// Transforms (`tf2_msgs/TFMessage`): the camera's pose in the world.
 pub const TF: &str = "/tf";
 
+/// Forecast depth images (`sensor_msgs/Image` 32FC1) are published on `<DEPTH_PREFIX>/k<k>`.
+pub const DEPTH_PREFIX: &str = "/defnet/depth";
+/// `defnet_msgs/DepthForecast` on `<FORECAST_PREFIX>/k<k>`.
+pub const FORECAST_PREFIX: &str = "/defnet/forecast";
+/// `diagnostic_msgs/DiagnosticArray`.
+pub const DIAGNOSTICS: &str = "/diagnostics";
+
 /// Fixed world frame of generated drives.
 pub const WORLD_FRAME: &str = "world";
 /// The camera's optical frame (x right, y down, z forward).

@@ -4,6 +4,7 @@ use super::metadata::{
     BagMetadata, FileInformation, MetadataFile, Nanoseconds, StartingTime, TopicMetadata,
     TopicWithCount, METADATA_VERSION, ROS_DISTRO,
 };
+use super::reader::ChannelInfo;
 use super::{
     BagError, QosProfile, MESSAGE_ENCODING, PROFILE, QOS_METADATA_KEY, ROSBAG2_METADATA_RECORD,
     SCHEMA_ENCODING,
@@ -47,8 +48,11 @@ pub struct TopicId(usize);
 #[derive(Debug)]
 struct Topic {
     name: String,
-    ty: &'static MessageType,
-    qos: QosProfile,
+    /// The type, for topics registered with [`BagWriter::add_topic`]; copied topics have none.
+    ty: Option<&'static MessageType>,
+    type_name: String,
+    /// `offered_qos_profiles` as metadata.yaml lists it.
+    qos: serde_yaml_ng::Value,
     channel: u16,
     count: u64,
     sequence: u32,
@@ -157,12 +161,12 @@ impl BagWriter {
     ) -> Result<TopicId, BagError> {
         if let Some(i) = self.topics.iter().position(|t| t.name == name) {
             let t = &self.topics[i];
-            if !std::ptr::eq(t.ty, ty) {
+            if !t.ty.is_some_and(|t| std::ptr::eq(t, ty)) {
                 return Err(BagError::TypeMismatch {
                     path: self.file.clone(),
                     topic: name.into(),
                     expected: ty.ros_name(),
-                    actual: t.ty.ros_name(),
+                    actual: t.type_name.clone(),
                 });
             }
             return Ok(TopicId(i));
@@ -187,9 +191,57 @@ impl BagWriter {
             .map_err(|e| self.mcap_err(e))?;
         self.topics.push(Topic {
             name: name.into(),
-            ty,
-            qos,
+            ty: Some(ty),
+            type_name: ty.ros_name(),
+            qos: serde_yaml_ng::to_value([&qos]).unwrap_or_default(),
             channel,
+            count: 0,
+            sequence: 0,
+        });
+        Ok(TopicId(self.topics.len() - 1))
+    }
+
+    /// Registers a topic copied from another bag: same name, schema and channel metadata
+    /// (QoS included), for writing its messages with [`BagWriter::write_cdr`].
+    pub fn add_topic_like(&mut self, channel: &ChannelInfo) -> Result<TopicId, BagError> {
+        if let Some(i) = self.topics.iter().position(|t| t.name == channel.topic) {
+            return Ok(TopicId(i));
+        }
+        let schema = match self.schemas.get(&channel.schema_name) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .mcap
+                    .add_schema(
+                        &channel.schema_name,
+                        &channel.schema_encoding,
+                        &channel.schema_data,
+                    )
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(channel.schema_name.clone(), id);
+                id
+            }
+        };
+        let id = self
+            .mcap
+            .add_channel(
+                schema,
+                &channel.topic,
+                &channel.message_encoding,
+                &channel.metadata,
+            )
+            .map_err(|e| self.mcap_err(e))?;
+        let qos = channel
+            .metadata
+            .get(QOS_METADATA_KEY)
+            .and_then(|q| serde_yaml_ng::from_str(q).ok())
+            .unwrap_or(serde_yaml_ng::Value::Sequence(Vec::new()));
+        self.topics.push(Topic {
+            name: channel.topic.clone(),
+            ty: None,
+            type_name: channel.schema_name.clone(),
+            qos,
+            channel: id,
             count: 0,
             sequence: 0,
         });
@@ -205,11 +257,11 @@ impl BagWriter {
         msg: &M,
     ) -> Result<(), BagError> {
         let t = self.topic(topic)?;
-        if !std::ptr::eq(t.ty, M::TYPE) {
+        if !t.ty.is_some_and(|t| std::ptr::eq(t, M::TYPE)) {
             return Err(BagError::TypeMismatch {
                 path: self.file.clone(),
                 topic: t.name.clone(),
-                expected: t.ty.ros_name(),
+                expected: t.type_name.clone(),
                 actual: M::TYPE.ros_name(),
             });
         }
@@ -290,9 +342,9 @@ impl BagWriter {
                 .map(|t| TopicWithCount {
                     topic_metadata: TopicMetadata {
                         name: t.name.clone(),
-                        type_name: t.ty.ros_name(),
+                        type_name: t.type_name.clone(),
                         serialization_format: MESSAGE_ENCODING.into(),
-                        offered_qos_profiles: serde_yaml_ng::to_value([&t.qos]).unwrap_or_default(),
+                        offered_qos_profiles: t.qos.clone(),
                         type_description_hash: String::new(),
                     },
                     message_count: t.count,

@@ -3,6 +3,7 @@
 //! loaded only for evaluation.
 
 use super::config::ModelConfig;
+use super::preprocess::{flow_tensor, image_tensor, k_tensor, scaled_intrinsics};
 use crate::bag::{BagReader, MessageFilter};
 use crate::topics;
 use anyhow::{bail, Context, Result};
@@ -12,7 +13,7 @@ use defnet_msgs::tf2_msgs::TFMessage;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 /// One camera frame at model resolution.
 #[derive(Debug)]
@@ -60,21 +61,6 @@ fn pose_of(tf: &TFMessage) -> Option<Isometry3<f64>> {
     ))
 }
 
-/// Resizes C x H x W to the model size (area-averaging when shrinking by whole factors).
-fn resize(x: &Tensor, h: i64, w: i64) -> Tensor {
-    let s = x.size();
-    let (fh, fw) = (s[1] / h, s[2] / w);
-    let x = x.unsqueeze(0);
-    let y = if s[1] == h * fh && s[2] == w * fw && fh == fw && fh > 1 {
-        x.avg_pool2d([fh, fw], [fh, fw], [0, 0], false, true, None::<i64>)
-    } else if (s[1], s[2]) == (h, w) {
-        x
-    } else {
-        x.upsample_bilinear2d([h, w], false, None, None)
-    };
-    y.squeeze_dim(0)
-}
-
 /// Loads one bag as a sequence at the model's resolution. Frames need an image, a flow field
 /// and a camera pose with the same stamp.
 pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Result<Sequence> {
@@ -116,20 +102,7 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
     let info = info.with_context(|| format!("{}: no {}", bag.display(), topics::CAMERA_INFO))?;
     let (sw, sh) = (info.width, info.height);
     let (h, w) = (cfg.height, cfg.width);
-    let (sx, sy) = (w as f64 / sw as f64, h as f64 / sh as f64);
-    let (fx, fy, cx, cy) = info.intrinsics();
-    let k = Tensor::from_slice(&[
-        (fx * sx) as f32,
-        0.0,
-        ((cx + 0.5) * sx - 0.5) as f32,
-        0.0,
-        (fy * sy) as f32,
-        ((cy + 0.5) * sy - 0.5) as f32,
-        0.0,
-        0.0,
-        1.0,
-    ])
-    .view([3, 3]);
+    let k = k_tensor(scaled_intrinsics(&info, w, h));
     let mut frames = Vec::new();
     for (stamp, image) in &images {
         let (Some(flow), Some(pose)) = (flows.get(stamp), poses.get(stamp)) else {
@@ -141,25 +114,14 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
                 bag.display()
             );
         }
-        let rgb = image.to_rgb8()?;
-        let img = Tensor::from_slice(&rgb)
-            .view([sh as i64, sw as i64, 3])
-            .permute([2, 0, 1])
-            .to_kind(Kind::Float)
-            / 255.0;
-        let f = flow.to_f32(Encoding::F32C2)?;
-        let f = Tensor::from_slice(&f)
-            .view([sh as i64, sw as i64, 2])
-            .permute([2, 0, 1]);
-        let scale = Tensor::from_slice(&[sx as f32, sy as f32]).view([2, 1, 1]);
-        let f = resize(&f.nan_to_num(0.0, 0.0, 0.0), h, w) * scale;
+        let (f, _) = flow_tensor(flow, h, w)?;
         let depth_gt = match depths.get(stamp) {
             Some(d) => Some(d.to_f32(Encoding::F32C1)?),
             None => None,
         };
         frames.push(Frame {
             stamp_ns: *stamp,
-            image: resize(&img, h, w),
+            image: image_tensor(image, h, w)?,
             flow: f,
             pose: *pose,
             depth_gt,

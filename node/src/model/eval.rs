@@ -122,7 +122,7 @@ pub fn median_scaled(gt: &[f32], pred: &[f32]) -> Vec<f32> {
 }
 
 /// Upsamples a model-resolution depth (1 x 1 x h x w) to the ground truth's size.
-fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
+pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
     let d = depth
         .upsample_bilinear2d([size.1 as i64, size.0 as i64], false, None, None)
         .contiguous()

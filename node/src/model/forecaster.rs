@@ -15,6 +15,7 @@ use tch::{nn, Device, Kind, Tensor};
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
+#[serde(rename_all = "lowercase")]
 pub enum Precision {
     F32,
     /// CUDA only.
@@ -212,21 +213,48 @@ impl Forecaster {
     /// Adds frame t (image 3 x H x W in [0, 1], flow 2 x H x W in pixels, both at model
     /// resolution) and returns the forecasts once the window (t-9, t-6, t-3, t) is complete.
     pub fn push(&mut self, image: &Tensor, flow: &Tensor) -> Vec<Forecast> {
+        self.observe(image, flow);
+        self.forecast_latest()
+    }
+
+    /// Encodes frame t into the cache without forecasting (when the caller is behind and
+    /// only wants the newest window forecast).
+    pub fn observe(&mut self, image: &Tensor, flow: &Tensor) {
         tch::no_grad(|| {
             let c = self.encode(image, flow);
             self.cache.push_back(c);
             while self.cache.len() > self.config.span() {
                 self.cache.pop_front();
             }
-            if self.cache.len() < self.config.span() {
-                return Vec::new();
-            }
-            let idx: Vec<usize> = (0..self.config.window)
-                .map(|i| i * self.config.stride)
+        })
+    }
+
+    /// Whether the cache holds a complete window.
+    pub fn ready(&self) -> bool {
+        self.cache.len() >= self.config.span()
+    }
+
+    /// Forecasts from the window ending at the newest observed frame; empty until the window
+    /// is complete.
+    pub fn forecast_latest(&self) -> Vec<Forecast> {
+        if !self.ready() {
+            return Vec::new();
+        }
+        tch::no_grad(|| {
+            let first = self.cache.len() - self.config.span();
+            let frames: Vec<&Cached> = (0..self.config.window)
+                .map(|i| &self.cache[first + i * self.config.stride])
                 .collect();
-            let frames: Vec<&Cached> = idx.iter().map(|&i| &self.cache[i]).collect();
             self.forecast(&frames)
         })
+    }
+
+    /// Uses another window length or stride than the weights were trained with (e.g. stride
+    /// 6 for a camera at twice the training frame rate). Clears the cache.
+    pub fn set_window(&mut self, window: usize, stride: usize) {
+        self.config.window = window.max(1);
+        self.config.stride = stride.max(1);
+        self.cache.clear();
     }
 
     /// Forecasts from a full window (oldest first) without the cache: every frame encoded anew.

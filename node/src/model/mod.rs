@@ -9,4 +9,6 @@ pub mod forecaster;
 pub mod geometry;
 pub mod losses;
 pub mod nets;
+pub mod preprocess;
+pub mod scale;
 pub mod train;

@@ -1,0 +1,28 @@
+# defnet on a live camera: `defnet node --params launch-configs/live.yaml`.
+# Inputs: a camera driver (image + camera_info) and an optical-flow node (32FC2, t-1 -> t).
+# Every key is optional; `defnet node --params FILE --print-params` lists them all.
+defnet:
+  ros__parameters:
+    weights: models
+    device: auto            # cuda when available, else cpu
+    precision: f32          # bf16 on CPU or CUDA, f16 on CUDA only
+    horizons: [5, 10]
+    output_resolution: camera
+    scale_mode: auto        # the shipped weights are odometry-trained: metres
+    camera_height_m: 1.65   # used by scale_mode camera_height
+    sync_tolerance_ms: 5.0
+    max_queue: 4            # a live node prefers fresh forecasts over completeness
+    topics:
+      image: /camera/image_raw
+      flow: /camera/flow
+      camera_info: /camera/camera_info
+    qos:
+      input: sensor_data
+      output: sensor_data
+      depth: 5
+    discovery:
+      range: localhost      # only this host; set subnet to reach other machines
+      domain_id: 0
+    ipc:
+      enabled: true
+      buffer: 4

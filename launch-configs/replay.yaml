@@ -1,0 +1,17 @@
+# defnet replaying bags (`defnet replay BAG --params launch-configs/replay.yaml --out OUT.mcap`,
+# or `defnet node` fed by `ros2 bag play`): the shipped weights, CPU, model-size outputs.
+# Every key is optional; `defnet node --print-params` lists them all with their defaults.
+defnet:
+  ros__parameters:
+    weights: models
+    device: auto
+    precision: f32
+    horizons: [5, 10]
+    output_resolution: model
+    scale_mode: auto
+    sync_tolerance_ms: 5.0
+    max_queue: 8
+    diagnostics_period_s: 1.0
+    discovery:
+      range: localhost
+      domain_id: 0

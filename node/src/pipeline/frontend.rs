@@ -1,0 +1,275 @@
+//! Everything between the transport and the model (sans-io): validation, image+flow pairing,
+//! the timeline (duplicates, late frames, jumps back, gaps), dt, and the model-size tensors.
+
+use super::diagnostics::{Diagnostics, Reason};
+use super::sync::{InputSync, Pair};
+use crate::model::preprocess::{flow_tensor, image_tensor};
+use defnet_msgs::image::{Encoding, ImageError};
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use std::collections::VecDeque;
+use std::time::Instant;
+use tch::Tensor;
+
+/// A validated frame at model size, ready for the model.
+#[derive(Debug)]
+pub struct Prepared {
+    /// Stamp of frame t, nanoseconds.
+    pub stamp_ns: i64,
+    /// Measured frame period (median of recent stamp differences), nanoseconds.
+    pub dt_ns: Option<i64>,
+    /// The window must restart at this frame (first frame, gap, jump back, overflow).
+    pub reset: bool,
+    /// 3 x H x W in [0, 1].
+    pub image: Tensor,
+    /// 2 x H x W, model pixels.
+    pub flow: Tensor,
+    /// The camera's optical frame.
+    pub frame_id: String,
+    /// The camera's image size (width, height) and its intrinsics [fx, fy, cx, cy].
+    pub camera_size: (u32, u32),
+    pub camera_intrinsics: [f64; 4],
+    /// When the message that completed this frame arrived.
+    pub received: Instant,
+}
+
+/// Settings of the front end.
+#[derive(Debug, Clone)]
+pub struct FrontendOptions {
+    /// Model input size.
+    pub height: i64,
+    pub width: i64,
+    /// Frames spanned by the window.
+    pub span: usize,
+    pub sync_tolerance_ns: i64,
+    pub max_pending: usize,
+    /// A gap longer than `span * dt * gap_reset_factor` restarts the window.
+    pub gap_reset_factor: f64,
+}
+
+const DT_HISTORY: usize = 15;
+/// Before dt is known, a jump back of more than this is a loop, not a late frame.
+const DEFAULT_JUMP_NS: i64 = 1_000_000_000;
+
+/// The front end's state.
+#[derive(Debug)]
+pub struct Frontend {
+    opts: FrontendOptions,
+    sync: InputSync,
+    camera_info: Option<CameraInfo>,
+    last_stamp: Option<i64>,
+    diffs: VecDeque<i64>,
+}
+
+impl Frontend {
+    pub fn new(opts: FrontendOptions) -> Self {
+        Frontend {
+            sync: InputSync::new(opts.sync_tolerance_ns, opts.max_pending),
+            opts,
+            camera_info: None,
+            last_stamp: None,
+            diffs: VecDeque::new(),
+        }
+    }
+
+    /// The latest valid camera_info.
+    pub fn camera_info(&self) -> Option<&CameraInfo> {
+        self.camera_info.as_ref()
+    }
+
+    /// Takes a camera_info (the newest valid one wins).
+    pub fn camera_info_in(&mut self, info: CameraInfo, diag: &mut Diagnostics) {
+        let (fx, fy, _, _) = info.intrinsics();
+        if info.width == 0 || info.height == 0 || !(fx > 0.0 && fy > 0.0) {
+            diag.count(
+                Reason::CameraInfoMismatch,
+                format!(
+                    "camera_info {}x{} with fx={fx} fy={fy} is not a usable pinhole calibration",
+                    info.width, info.height
+                ),
+            );
+            return;
+        }
+        self.camera_info = Some(info);
+    }
+
+    /// Takes an image; returns a frame when it completes one.
+    pub fn image_in(
+        &mut self,
+        image: Image,
+        received: Instant,
+        diag: &mut Diagnostics,
+    ) -> Option<Prepared> {
+        let pair = self.sync.push_image(image, diag)?;
+        self.accept(pair, received, diag)
+    }
+
+    /// Takes a flow field; returns a frame when it completes one.
+    pub fn flow_in(
+        &mut self,
+        flow: Image,
+        received: Instant,
+        diag: &mut Diagnostics,
+    ) -> Option<Prepared> {
+        let pair = self.sync.push_flow(flow, diag)?;
+        self.accept(pair, received, diag)
+    }
+
+    /// Current frame period estimate, nanoseconds.
+    pub fn dt_ns(&self) -> Option<i64> {
+        if self.diffs.is_empty() {
+            return None;
+        }
+        let mut d: Vec<i64> = self.diffs.iter().copied().collect();
+        d.sort_unstable();
+        Some(d[d.len() / 2])
+    }
+
+    fn accept(
+        &mut self,
+        pair: Pair,
+        received: Instant,
+        diag: &mut Diagnostics,
+    ) -> Option<Prepared> {
+        let Pair {
+            stamp_ns,
+            image,
+            flow,
+        } = pair;
+        let Some(info) = &self.camera_info else {
+            diag.count(
+                Reason::CameraInfoMissing,
+                format!("frame at {stamp_ns} ns dropped: no camera_info received yet"),
+            );
+            return None;
+        };
+        let what = |e: &ImageError| match e {
+            ImageError::WrongEncoding { .. } | ImageError::UnknownEncoding(_) => {
+                Reason::WrongEncoding
+            }
+            _ => Reason::BadSize,
+        };
+        use Encoding::*;
+        if let Err(e) = image.layout_as(&[Rgb8, Bgr8, Mono8]) {
+            diag.count(what(&e), format!("image at {stamp_ns} ns dropped: {e}"));
+            return None;
+        }
+        if let Err(e) = flow.layout_as(&[F32C2]) {
+            diag.count(what(&e), format!("flow at {stamp_ns} ns dropped: {e}"));
+            return None;
+        }
+        if (image.width, image.height) != (flow.width, flow.height) {
+            diag.count(
+                Reason::ResolutionMismatch,
+                format!(
+                    "frame at {stamp_ns} ns dropped: image {}x{} but flow {}x{}",
+                    image.width, image.height, flow.width, flow.height
+                ),
+            );
+            return None;
+        }
+        if (image.width, image.height) != (info.width, info.height) {
+            diag.count(
+                Reason::CameraInfoMismatch,
+                format!(
+                    "frame at {stamp_ns} ns dropped: image {}x{} but camera_info {}x{}",
+                    image.width, image.height, info.width, info.height
+                ),
+            );
+            return None;
+        }
+        let (fx, fy, cx, cy) = info.intrinsics();
+        let camera_intrinsics = [fx, fy, cx, cy];
+        let reset = self.timeline(stamp_ns, diag)?;
+        let (h, w) = (self.opts.height, self.opts.width);
+        // Layouts were checked above, so these conversions cannot fail on size or encoding.
+        let image_t = match image_tensor(&image, h, w) {
+            Ok(t) => t,
+            Err(e) => {
+                diag.count(what(&e), format!("image at {stamp_ns} ns dropped: {e}"));
+                return None;
+            }
+        };
+        let (flow_t, nonfinite) = match flow_tensor(&flow, h, w) {
+            Ok(t) => t,
+            Err(e) => {
+                diag.count(what(&e), format!("flow at {stamp_ns} ns dropped: {e}"));
+                return None;
+            }
+        };
+        if nonfinite > 0 {
+            diag.count(
+                Reason::FlowNonFinite,
+                format!("flow at {stamp_ns} ns has {nonfinite} NaN/Inf vectors, read as zero"),
+            );
+        }
+        diag.frame_in();
+        Some(Prepared {
+            stamp_ns,
+            dt_ns: self.dt_ns(),
+            reset,
+            image: image_t,
+            flow: flow_t,
+            frame_id: image.header.frame_id.clone(),
+            camera_size: (image.width, image.height),
+            camera_intrinsics,
+            received,
+        })
+    }
+
+    /// Places `stamp` on the timeline: `Some(reset)` to use the frame, `None` to drop it.
+    fn timeline(&mut self, stamp: i64, diag: &mut Diagnostics) -> Option<bool> {
+        let span_ns = self
+            .dt_ns()
+            .map(|dt| (dt as f64 * self.opts.span as f64 * self.opts.gap_reset_factor) as i64);
+        let Some(last) = self.last_stamp else {
+            self.last_stamp = Some(stamp);
+            return Some(true);
+        };
+        if stamp == last {
+            diag.count(
+                Reason::DuplicateStamp,
+                format!("frame at {stamp} ns dropped: stamp already processed"),
+            );
+            return None;
+        }
+        if stamp < last {
+            if last - stamp > span_ns.unwrap_or(DEFAULT_JUMP_NS) {
+                diag.count(
+                    Reason::TimeJumpBack,
+                    format!(
+                        "time jumped back {:.3} s (bag loop?): window restarts",
+                        (last - stamp) as f64 * 1e-9
+                    ),
+                );
+                self.last_stamp = Some(stamp);
+                self.sync.clear();
+                return Some(true);
+            }
+            diag.count(
+                Reason::OutOfOrder,
+                format!(
+                    "frame at {stamp} ns dropped: {:.3} s older than the newest",
+                    (last - stamp) as f64 * 1e-9
+                ),
+            );
+            return None;
+        }
+        self.last_stamp = Some(stamp);
+        let gap = stamp - last;
+        if span_ns.is_some_and(|s| gap > s) {
+            diag.count(
+                Reason::GapReset,
+                format!(
+                    "gap of {:.3} s is longer than the window: window restarts",
+                    gap as f64 * 1e-9
+                ),
+            );
+            return Some(true);
+        }
+        self.diffs.push_back(gap);
+        while self.diffs.len() > DT_HISTORY {
+            self.diffs.pop_front();
+        }
+        Some(false)
+    }
+}

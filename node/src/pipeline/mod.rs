@@ -1,0 +1,165 @@
+//! The node's pipeline, transport-free: messages in, forecasts out. The live node feeds it from
+//! DDS (model on its own thread), `defnet replay` from a bag (synchronously, deterministic).
+//!
+//! transport -> [`frontend`] (validate, pair, timeline) -> [`backend`] (model, scale) ->
+//! [`outputs`] (messages) ; [`diagnostics`] counts everything dropped on the way.
+
+pub mod backend;
+pub mod diagnostics;
+pub mod frontend;
+pub mod outputs;
+pub mod params;
+pub mod sync;
+
+use crate::model::forecaster::Forecaster;
+use anyhow::{bail, Context, Result};
+use backend::{Backend, Scaling};
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use diagnostics::{Diagnostics, Reason};
+use frontend::{Frontend, FrontendOptions};
+use outputs::ForecastOutput;
+use params::{DeviceParam, NodeParams, ScaleParam};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+use tch::Device;
+
+/// One decoded input message.
+#[derive(Debug, Clone)]
+pub enum Input {
+    Image(Image),
+    Flow(Image),
+    CameraInfo(Box<CameraInfo>),
+}
+
+/// The device `p` asks for.
+pub fn device_of(p: &NodeParams) -> Result<Device> {
+    Ok(match p.device {
+        DeviceParam::Cpu => Device::Cpu,
+        DeviceParam::Auto => Device::cuda_if_available(),
+        DeviceParam::Cuda => {
+            if !tch::Cuda::is_available() {
+                bail!("device cuda requested but CUDA is not available (build with --features cuda after .ci/setup --gpu, or use device auto/cpu)");
+            }
+            Device::Cuda(0)
+        }
+    })
+}
+
+/// Identifies the weights of horizon `k`: preset, size, horizon and a CRC32 of the files.
+pub fn model_id(weights: &std::path::Path, k: usize, forecaster: &Forecaster) -> Result<String> {
+    let mut h = crc32fast::Hasher::new();
+    for f in [
+        "oracle.safetensors".to_string(),
+        format!("defnet_k{k}.safetensors"),
+    ] {
+        let p = weights.join(&f);
+        h.update(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?);
+    }
+    let c = &forecaster.config;
+    Ok(format!(
+        "defnet-{:?}-{}x{}-k{k}-{:08x}",
+        c.preset,
+        c.width,
+        c.height,
+        h.finalize()
+    )
+    .to_lowercase())
+}
+
+/// Loads the weights `p` names and builds the model side.
+pub fn load_backend(p: &NodeParams) -> Result<Backend> {
+    let device = device_of(p)?;
+    let mut forecaster = Forecaster::load(&p.weights, &p.horizons, device, p.precision)
+        .with_context(|| format!("loading weights from {}", p.weights.display()))?;
+    let (w0, s0) = (forecaster.config.window, forecaster.config.stride);
+    let window = if p.window == 0 { w0 } else { p.window };
+    let stride = if p.stride == 0 { s0 } else { p.stride };
+    if (window, stride) != (w0, s0) {
+        tracing::warn!(
+            "window {window} stride {stride} differs from the weights' {w0}/{s0}: forecasts may degrade"
+        );
+        forecaster.set_window(window, stride);
+    }
+    let scaling = match p.scale_mode {
+        // Every shipped and `defnet train`-made model uses odometry poses: metric.
+        ScaleParam::Auto | ScaleParam::Odometry => Scaling::Odometry,
+        ScaleParam::Relative => Scaling::Relative,
+        ScaleParam::CameraHeight => Scaling::CameraHeight(p.camera_height_m),
+    };
+    let mut ids = BTreeMap::new();
+    for &k in &p.horizons {
+        ids.insert(k, Arc::from(model_id(&p.weights, k, &forecaster)?));
+    }
+    tracing::info!(
+        device = ?device,
+        precision = ?p.precision,
+        horizons = ?p.horizons,
+        "model loaded from {}",
+        p.weights.display()
+    );
+    Ok(Backend::new(forecaster, p.output_resolution, scaling, ids))
+}
+
+/// The front end that suits `backend`.
+pub fn frontend_for(p: &NodeParams, backend: &Backend) -> Frontend {
+    let c = &backend.forecaster.config;
+    Frontend::new(FrontendOptions {
+        height: c.height,
+        width: c.width,
+        span: backend.span(),
+        sync_tolerance_ns: (p.sync_tolerance_ms * 1e6) as i64,
+        max_pending: p.max_pending,
+        gap_reset_factor: p.gap_reset_factor,
+    })
+}
+
+/// Front end, model and counters in one synchronous pipeline: every frame is forecast.
+pub struct Pipeline {
+    pub front: Frontend,
+    pub back: Backend,
+    pub diag: Diagnostics,
+}
+
+impl Pipeline {
+    pub fn new(p: &NodeParams) -> Result<Self> {
+        let back = load_backend(p)?;
+        Ok(Pipeline {
+            front: frontend_for(p, &back),
+            back,
+            diag: Diagnostics::new(),
+        })
+    }
+
+    /// Feeds one message; returns the forecasts it completes.
+    pub fn handle(&mut self, input: Input, received: Instant) -> Vec<ForecastOutput> {
+        let frame = match input {
+            Input::CameraInfo(info) => {
+                self.front.camera_info_in(*info, &mut self.diag);
+                None
+            }
+            Input::Image(m) => self.front.image_in(m, received, &mut self.diag),
+            Input::Flow(m) => self.front.flow_in(m, received, &mut self.diag),
+        };
+        let Some(frame) = frame else {
+            return Vec::new();
+        };
+        let done = self.back.process(&frame, true);
+        for (reason, detail) in done.dropped {
+            self.diag.count(reason, detail);
+        }
+        let out = done.outputs;
+        for _ in &out {
+            self.diag.forecast_out(received.elapsed().as_secs_f64());
+        }
+        out
+    }
+
+    /// Counts a message of `topic` that could not be decoded.
+    pub fn malformed(&mut self, topic: &str, error: impl std::fmt::Display) {
+        self.diag.count(
+            Reason::MalformedCdr,
+            format!("message on {topic} dropped: {error}"),
+        );
+    }
+}

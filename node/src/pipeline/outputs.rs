@@ -1,0 +1,97 @@
+//! A forecast as it leaves the model, and the ROS messages built from it (REP 118 depth,
+//! stamped at the target time).
+
+use defnet_msgs::builtin_interfaces::Time;
+use defnet_msgs::defnet_msgs::{DepthForecast, ScaleMode};
+use defnet_msgs::image::Encoding;
+use defnet_msgs::sensor_msgs::Image;
+use defnet_msgs::std_msgs::Header;
+use std::sync::Arc;
+use tch::Tensor;
+
+/// One forecast depth map with its stamps and metadata.
+#[derive(Debug)]
+pub struct ForecastOutput {
+    /// Horizon, frames.
+    pub k: usize,
+    /// Stamp of the newest observed frame t, nanoseconds.
+    pub source_stamp_ns: i64,
+    /// Frame period used for the target stamp, nanoseconds.
+    pub dt_ns: i64,
+    /// Depth, metres along the optical axis (or relative, see `scale_mode`): `height` x
+    /// `width`, f32, contiguous on the CPU.
+    pub depth: Tensor,
+    pub width: u32,
+    pub height: u32,
+    /// Pinhole intrinsics [fx, fy, cx, cy] at this resolution, pixels.
+    pub intrinsics: [f64; 4],
+    pub scale_mode: ScaleMode,
+    /// The camera's optical frame.
+    pub frame_id: String,
+    /// Counts forecasts of this horizon since start.
+    pub sequence: u64,
+    /// Identifies the weights.
+    pub model_id: Arc<str>,
+    pub min_depth: f32,
+    pub max_depth: f32,
+    /// When the input that completed frame t arrived.
+    pub received: std::time::Instant,
+}
+
+impl ForecastOutput {
+    /// Target stamp t + k * dt, nanoseconds.
+    pub fn target_stamp_ns(&self) -> i64 {
+        self.source_stamp_ns + self.k as i64 * self.dt_ns
+    }
+
+    /// Copies the depth values (row-major) into `out`, which must hold `width * height`.
+    pub fn copy_depth(&self, out: &mut [f32]) {
+        let n = out.len();
+        self.depth.copy_data(out, n);
+    }
+
+    /// The depth values, row-major.
+    pub fn depth_values(&self) -> Vec<f32> {
+        let mut v = vec![0f32; (self.width * self.height) as usize];
+        self.copy_depth(&mut v);
+        v
+    }
+
+    /// `sensor_msgs/Image` 32FC1 stamped at the target time.
+    pub fn image_msg(&self) -> Image {
+        let header = Header {
+            stamp: Time::from_nanos(self.target_stamp_ns()),
+            frame_id: self.frame_id.clone(),
+        };
+        let v = self.depth_values();
+        let mut data = Vec::with_capacity(v.len() * 4);
+        for x in &v {
+            data.extend_from_slice(&x.to_le_bytes());
+        }
+        Image {
+            header,
+            height: self.height,
+            width: self.width,
+            encoding: Encoding::F32C1.as_str().into(),
+            is_bigendian: 0,
+            step: self.width * 4,
+            data,
+        }
+    }
+
+    /// `defnet_msgs/DepthForecast` wrapping [`ForecastOutput::image_msg`].
+    pub fn forecast_msg(&self) -> DepthForecast {
+        let depth = self.image_msg();
+        DepthForecast {
+            header: depth.header.clone(),
+            source_stamp: Time::from_nanos(self.source_stamp_ns),
+            horizon_frames: self.k as u32,
+            horizon_sec: self.k as f64 * self.dt_ns as f64 * 1e-9,
+            depth,
+            min_depth: self.min_depth,
+            max_depth: self.max_depth,
+            scale_mode: self.scale_mode as u8,
+            model_id: self.model_id.to_string(),
+        }
+    }
+}

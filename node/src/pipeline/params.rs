@@ -1,0 +1,351 @@
+//! The node's parameters: one struct, every field with a default and a doc line, read from a
+//! ROS 2 params file (`<node name or /**>: ros__parameters: {...}`). Unknown keys and invalid
+//! values are rejected with a message naming them.
+
+use crate::model::forecaster::Precision;
+use crate::topics;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Where the model runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceParam {
+    /// CUDA when available, else the CPU.
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+/// Size of the published depth images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OutputResolution {
+    /// The model's input size (cheapest).
+    Model,
+    /// The camera's size from camera_info (bilinear upsampling of the forecast).
+    Camera,
+}
+
+/// How forecast depth is scaled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScaleParam {
+    /// As the weights were trained: metric for odometry-trained weights (all shipped ones).
+    Auto,
+    /// Raw model output, labelled relative (correct up to a global factor).
+    Relative,
+    /// Raw model output, labelled metric (weights trained with odometry poses).
+    Odometry,
+    /// Rescaled per forecast so the fitted ground plane lies `camera_height_m` below the camera.
+    CameraHeight,
+}
+
+/// QoS of a group of topics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QosParam {
+    /// Best effort, volatile, keep last `depth` (ROS 2 sensor-data profile).
+    SensorData,
+    /// Reliable, volatile, keep last `depth`.
+    Reliable,
+}
+
+/// DDS discovery range (as `ROS_AUTOMATIC_DISCOVERY_RANGE`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiscoveryRange {
+    /// Only this host: DDS binds and advertises loopback only.
+    Localhost,
+    /// Every interface of this host.
+    Subnet,
+}
+
+/// Topic names (remappings). Relative names resolve in the node's namespace.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TopicParams {
+    /// Camera image (`sensor_msgs/Image` rgb8/bgr8/mono8).
+    pub image: String,
+    /// Optical flow t-1 -> t (`sensor_msgs/Image` 32FC2), stamped like image t.
+    pub flow: String,
+    /// Camera calibration (`sensor_msgs/CameraInfo`).
+    pub camera_info: String,
+    /// Forecast depth images are published on `<depth_prefix>/k<k>` (32FC1).
+    pub depth_prefix: String,
+    /// `defnet_msgs/DepthForecast` on `<forecast_prefix>/k<k>`.
+    pub forecast_prefix: String,
+    /// `diagnostic_msgs/DiagnosticArray`.
+    pub diagnostics: String,
+}
+
+impl Default for TopicParams {
+    fn default() -> Self {
+        TopicParams {
+            image: topics::IMAGE.into(),
+            flow: topics::FLOW.into(),
+            camera_info: topics::CAMERA_INFO.into(),
+            depth_prefix: topics::DEPTH_PREFIX.into(),
+            forecast_prefix: topics::FORECAST_PREFIX.into(),
+            diagnostics: topics::DIAGNOSTICS.into(),
+        }
+    }
+}
+
+impl TopicParams {
+    /// Depth image topic of horizon `k`.
+    pub fn depth(&self, k: usize) -> String {
+        format!("{}/k{k}", self.depth_prefix)
+    }
+    /// DepthForecast topic of horizon `k`.
+    pub fn forecast(&self, k: usize) -> String {
+        format!("{}/k{k}", self.forecast_prefix)
+    }
+}
+
+/// DDS quality of service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QosParams {
+    /// Subscriptions to image, flow and camera_info.
+    pub input: QosParam,
+    /// Forecast publishers.
+    pub output: QosParam,
+    /// History depth of every reader and writer.
+    pub depth: usize,
+}
+
+impl Default for QosParams {
+    fn default() -> Self {
+        QosParams {
+            input: QosParam::SensorData,
+            output: QosParam::SensorData,
+            depth: 5,
+        }
+    }
+}
+
+/// DDS discovery.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiscoveryParams {
+    /// Overridden by the environment's `ROS_AUTOMATIC_DISCOVERY_RANGE`/`ROS_LOCALHOST_ONLY`
+    /// only towards localhost, never wider.
+    pub range: DiscoveryRange,
+    /// `ROS_DOMAIN_ID`, unless the environment sets one.
+    pub domain_id: u16,
+}
+
+impl Default for DiscoveryParams {
+    fn default() -> Self {
+        DiscoveryParams {
+            range: DiscoveryRange::Localhost,
+            domain_id: 0,
+        }
+    }
+}
+
+/// Zero-copy outputs over iceoryx2.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IpcParams {
+    /// Publish `defnet/depth/k<k>` services.
+    pub enabled: bool,
+    /// Samples a slow subscriber may hold back before the oldest is overwritten.
+    pub buffer: usize,
+    /// Subscribers the services accept.
+    pub max_subscribers: usize,
+}
+
+impl Default for IpcParams {
+    fn default() -> Self {
+        IpcParams {
+            enabled: true,
+            buffer: 4,
+            max_subscribers: 8,
+        }
+    }
+}
+
+/// Every parameter of the node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NodeParams {
+    /// ROS node name: the params file's node key (`defnet` under `/**`).
+    #[serde(skip)]
+    pub node_name: String,
+    /// ROS namespace, absolute: from the node key (`/ns/name`), else `/`.
+    #[serde(skip)]
+    pub namespace: String,
+    /// Folder with `oracle.safetensors` and `defnet_k<k>.safetensors` (relative to the working
+    /// directory).
+    pub weights: PathBuf,
+    /// auto, cpu or cuda.
+    pub device: DeviceParam,
+    /// f32, bf16, or f16 (CUDA only).
+    pub precision: Precision,
+    /// Forecast horizons, frames; each needs its weights.
+    pub horizons: Vec<usize>,
+    /// Past frames per window; 0 takes the weights' value.
+    pub window: usize,
+    /// Frames between window entries; 0 takes the weights' value.
+    pub stride: usize,
+    /// model or camera.
+    pub output_resolution: OutputResolution,
+    /// auto, relative, odometry or camera_height.
+    pub scale_mode: ScaleParam,
+    /// Camera height above the ground, metres (scale_mode camera_height).
+    pub camera_height_m: f64,
+    /// Image and flow pair when their stamps differ by at most this, milliseconds.
+    pub sync_tolerance_ms: f64,
+    /// Frames waiting for the model at most; beyond it the oldest are dropped (and counted).
+    pub max_queue: usize,
+    /// Unpaired images or flows kept while waiting for their partner.
+    pub max_pending: usize,
+    /// A stamp gap longer than the window's span (in frames) times this resets the window.
+    pub gap_reset_factor: f64,
+    /// Period of `/diagnostics`, seconds.
+    pub diagnostics_period_s: f64,
+    pub topics: TopicParams,
+    pub qos: QosParams,
+    pub discovery: DiscoveryParams,
+    pub ipc: IpcParams,
+}
+
+impl Default for NodeParams {
+    fn default() -> Self {
+        NodeParams {
+            node_name: "defnet".into(),
+            namespace: "/".into(),
+            weights: PathBuf::from("models"),
+            device: DeviceParam::Auto,
+            precision: Precision::F32,
+            horizons: vec![5, 10],
+            window: 0,
+            stride: 0,
+            output_resolution: OutputResolution::Model,
+            scale_mode: ScaleParam::Auto,
+            camera_height_m: 1.65,
+            sync_tolerance_ms: 5.0,
+            max_queue: 8,
+            max_pending: 16,
+            gap_reset_factor: 1.0,
+            diagnostics_period_s: 1.0,
+            topics: TopicParams::default(),
+            qos: QosParams::default(),
+            discovery: DiscoveryParams::default(),
+            ipc: IpcParams::default(),
+        }
+    }
+}
+
+impl NodeParams {
+    /// Reads a ROS 2 params file. It must hold one node entry (the node's name, or `/**`)
+    /// with a `ros__parameters` map; keys may be nested maps or dotted (`qos.depth`).
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading params file {}", path.display()))?;
+        Self::from_yaml(&text).with_context(|| format!("params file {}", path.display()))
+    }
+
+    /// Parses the text of a ROS 2 params file (see [`NodeParams::from_file`]).
+    pub fn from_yaml(text: &str) -> Result<Self> {
+        let doc: serde_yaml_ng::Value = serde_yaml_ng::from_str(text).context("not YAML")?;
+        let map = doc
+            .as_mapping()
+            .context("expected `<node>: ros__parameters: {...}`")?;
+        if map.len() != 1 {
+            bail!("expected exactly one node entry, found {}", map.len());
+        }
+        let (node_key, body) = map.iter().next().context("empty params file")?;
+        let node_key = node_key.as_str().context("node key must be a string")?;
+        let params = body
+            .get("ros__parameters")
+            .with_context(|| format!("`{node_key}` has no `ros__parameters`"))?;
+        let params = expand_dotted(params.clone())?;
+        let mut p: NodeParams = serde_yaml_ng::from_value(params)
+            .map_err(|e| anyhow::anyhow!("invalid parameter: {e}"))?;
+        if node_key != "/**" {
+            // The key names the node, as `--params-file` matches it: `name` or `/ns/name`.
+            let (ns, name) = node_key.rsplit_once('/').unwrap_or(("", node_key));
+            p.node_name = name.to_string();
+            p.namespace = if ns.is_empty() {
+                "/".into()
+            } else {
+                ns.to_string()
+            };
+        }
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// Checks values that the types alone do not.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: &str| Err(anyhow::anyhow!("invalid parameter {what}"));
+        if self.horizons.is_empty() || self.horizons.contains(&0) {
+            return bad("horizons: need at least one horizon, each >= 1 frame");
+        }
+        if self.node_name.is_empty()
+            || !self
+                .node_name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_')
+        {
+            return bad("node_name: letters, digits and underscores only");
+        }
+        if !self.namespace.starts_with('/') {
+            return bad("namespace: must be absolute (start with /)");
+        }
+        if !(self.sync_tolerance_ms >= 0.0 && self.sync_tolerance_ms < 1000.0) {
+            return bad("sync_tolerance_ms: must be in [0, 1000)");
+        }
+        if self.max_queue == 0 || self.max_pending == 0 || self.qos.depth == 0 {
+            return bad("max_queue, max_pending and qos.depth must be >= 1");
+        }
+        if self.gap_reset_factor.is_nan() || self.gap_reset_factor <= 0.0 {
+            return bad("gap_reset_factor: must be > 0");
+        }
+        if self.diagnostics_period_s.is_nan() || self.diagnostics_period_s <= 0.0 {
+            return bad("diagnostics_period_s: must be > 0");
+        }
+        if self.scale_mode == ScaleParam::CameraHeight
+            && (self.camera_height_m.is_nan() || self.camera_height_m <= 0.0)
+        {
+            return bad("camera_height_m: must be > 0 with scale_mode camera_height");
+        }
+        if self.ipc.enabled && (self.ipc.buffer == 0 || self.ipc.max_subscribers == 0) {
+            return bad("ipc.buffer and ipc.max_subscribers must be >= 1");
+        }
+        Ok(())
+    }
+}
+
+/// Turns `{"a.b": 1}` into `{"a": {"b": 1}}` (ROS 2 accepts both spellings).
+fn expand_dotted(v: serde_yaml_ng::Value) -> Result<serde_yaml_ng::Value> {
+    use serde_yaml_ng::{Mapping, Value};
+    let Value::Mapping(m) = v else {
+        bail!("ros__parameters must be a map");
+    };
+    let mut out = Mapping::new();
+    for (k, v) in m {
+        let key = k
+            .as_str()
+            .context("parameter names must be strings")?
+            .to_string();
+        let v = if v.is_mapping() { expand_dotted(v)? } else { v };
+        let mut parts = key.split('.').collect::<Vec<_>>();
+        let last = parts.pop().unwrap_or_default();
+        let mut cur = &mut out;
+        for part in parts {
+            let entry = cur
+                .entry(Value::String(part.into()))
+                .or_insert_with(|| Value::Mapping(Mapping::new()));
+            cur = entry
+                .as_mapping_mut()
+                .with_context(|| format!("parameter {key}: `{part}` is not a group"))?;
+        }
+        cur.insert(Value::String(last.into()), v);
+    }
+    Ok(Value::Mapping(out))
+}

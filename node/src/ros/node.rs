@@ -1,0 +1,390 @@
+//! `defnet node`: the live ROS 2 node. Subscriptions run on tokio and feed the front end;
+//! the model runs on its own thread, which never waits on I/O and, when it falls behind,
+//! encodes every queued frame but forecasts only the newest window.
+
+use super::dds;
+use super::ipc::IpcOutputs;
+use super::recorder::{RecordSender, Recorder};
+use crate::bag::QosProfile as BagQos;
+use crate::pipeline::backend::Backend;
+use crate::pipeline::diagnostics::{Diagnostics, Reason};
+use crate::pipeline::frontend::{Frontend, Prepared};
+use crate::pipeline::params::{NodeParams, QosParam};
+use crate::pipeline::{frontend_for, load_backend};
+use anyhow::{Context, Result};
+use defnet_msgs::builtin_interfaces::Time;
+use defnet_msgs::defnet_msgs::DepthForecast;
+use defnet_msgs::diagnostic_msgs::DiagnosticArray;
+use defnet_msgs::ipc::ServiceConfig;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::RosMessage;
+use futures::StreamExt;
+use ros2_client::{Publisher, Subscription};
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// How the node runs besides its parameters.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Record inputs and outputs to this bag.
+    pub record: Option<PathBuf>,
+    /// Stop after this long (tests, benchmarks); `None`: until SIGINT/SIGTERM.
+    pub duration: Option<Duration>,
+}
+
+/// State shared by the transport tasks and the model thread.
+struct Shared {
+    front: Mutex<Frontend>,
+    diag: Mutex<Diagnostics>,
+    queue: Mutex<Queue>,
+    ready: Condvar,
+    stop: AtomicBool,
+}
+
+#[derive(Default)]
+struct Queue {
+    frames: VecDeque<Prepared>,
+    /// Frames were dropped: the next one must restart the window.
+    broken: bool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic elsewhere must not take the node down with poisoned locks.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn bag_qos(q: QosParam, depth: usize) -> BagQos {
+    match q {
+        QosParam::SensorData => BagQos::sensor_data(),
+        QosParam::Reliable => BagQos::reliable(depth as u32),
+    }
+}
+
+/// Runs the node until SIGINT/SIGTERM (or `opts.duration`).
+pub fn run(params: NodeParams, opts: RunOptions) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(run_async(params, opts))
+}
+
+async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
+    // Weights first: a bad path fails before anything joins the graph.
+    let backend = load_backend(&p)?;
+    let shared = Arc::new(Shared {
+        front: Mutex::new(frontend_for(&p, &backend)),
+        diag: Mutex::new(Diagnostics::new()),
+        queue: Mutex::new(Queue::default()),
+        ready: Condvar::new(),
+        stop: AtomicBool::new(false),
+    });
+    let recorder = opts.record.as_deref().map(Recorder::start).transpose()?;
+    let rec = recorder.as_ref().and_then(Recorder::sender);
+
+    let ctx = dds::context(&p)?;
+    let mut node = dds::node(&ctx, &p)?;
+    let in_qos = dds::qos(p.qos.input, p.qos.depth);
+    let out_qos = dds::qos(p.qos.output, p.qos.depth);
+    let sub = |node: &mut ros2_client::Node, name: &str| -> Result<Subscription<Image>> {
+        let t = dds::topic::<Image>(node, name, &in_qos)?;
+        node.create_subscription(&t, Some(in_qos.clone()))
+            .map_err(|e| anyhow::anyhow!("subscribing {name}: {e:?}"))
+    };
+    let image_sub = sub(&mut node, &p.topics.image)?;
+    let flow_sub = sub(&mut node, &p.topics.flow)?;
+    let info_topic = dds::topic::<CameraInfo>(&node, &p.topics.camera_info, &in_qos)?;
+    let info_sub: Subscription<CameraInfo> = node
+        .create_subscription(&info_topic, Some(in_qos.clone()))
+        .map_err(|e| anyhow::anyhow!("subscribing {}: {e:?}", p.topics.camera_info))?;
+
+    let mut outputs = BTreeMap::new();
+    for &k in &p.horizons {
+        let ti = dds::topic::<Image>(&node, &p.topics.depth(k), &out_qos)?;
+        let tf = dds::topic::<DepthForecast>(&node, &p.topics.forecast(k), &out_qos)?;
+        let pi: Publisher<Image> = node
+            .create_publisher(&ti, Some(out_qos.clone()))
+            .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.depth(k)))?;
+        let pf: Publisher<DepthForecast> = node
+            .create_publisher(&tf, Some(out_qos.clone()))
+            .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.forecast(k)))?;
+        outputs.insert(k, (pi, pf));
+    }
+    let diag_qos = dds::qos(QosParam::Reliable, 10);
+    let td = dds::topic::<DiagnosticArray>(&node, &p.topics.diagnostics, &diag_qos)?;
+    let diag_pub: Publisher<DiagnosticArray> = node
+        .create_publisher(&td, Some(diag_qos))
+        .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.diagnostics))?;
+
+    let model = {
+        let (shared, p, rec) = (shared.clone(), p.clone(), rec.clone());
+        std::thread::Builder::new()
+            .name("defnet-model".into())
+            .spawn(move || model_thread(backend, outputs, shared, &p, rec))?
+    };
+
+    let in_bag_qos = bag_qos(p.qos.input, p.qos.depth);
+    let mut tasks = Vec::new();
+    for (sub, topic, is_flow) in [
+        (image_sub, p.topics.image.clone(), false),
+        (flow_sub, p.topics.flow.clone(), true),
+    ] {
+        let (shared, rec, in_bag_qos) = (shared.clone(), rec.clone(), in_bag_qos.clone());
+        let max_queue = p.max_queue;
+        tasks.push(tokio::spawn(async move {
+            let mut stream = std::pin::pin!(sub.async_stream());
+            while let Some(r) = stream.next().await {
+                let received = Instant::now();
+                match r {
+                    Ok((msg, _)) => {
+                        if let Some(rec) = &rec {
+                            rec.send(&topic, in_bag_qos.clone(), now_ns(), &msg);
+                        }
+                        let frame = {
+                            let mut front = lock(&shared.front);
+                            let mut diag = lock(&shared.diag);
+                            if is_flow {
+                                front.flow_in(msg, received, &mut diag)
+                            } else {
+                                front.image_in(msg, received, &mut diag)
+                            }
+                        };
+                        if let Some(f) = frame {
+                            enqueue(&shared, f, max_queue);
+                        }
+                    }
+                    Err(e) => lock(&shared.diag).count(
+                        Reason::MalformedCdr,
+                        format!("message on {topic} dropped: {e:?}"),
+                    ),
+                }
+            }
+        }));
+    }
+    {
+        let (shared, rec, topic) = (shared.clone(), rec.clone(), p.topics.camera_info.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut stream = std::pin::pin!(info_sub.async_stream());
+            while let Some(r) = stream.next().await {
+                match r {
+                    Ok((msg, _)) => {
+                        if let Some(rec) = &rec {
+                            rec.send(&topic, in_bag_qos.clone(), now_ns(), &msg);
+                        }
+                        let mut diag = lock(&shared.diag);
+                        lock(&shared.front).camera_info_in(msg, &mut diag);
+                    }
+                    Err(e) => lock(&shared.diag).count(
+                        Reason::MalformedCdr,
+                        format!("message on {topic} dropped: {e:?}"),
+                    ),
+                }
+            }
+        }));
+    }
+    {
+        let (shared, rec, p) = (shared.clone(), rec.clone(), p.clone());
+        tasks.push(tokio::spawn(async move {
+            let period = Duration::from_secs_f64(p.diagnostics_period_s);
+            let mut tick = tokio::time::interval(period);
+            tick.tick().await;
+            loop {
+                tick.tick().await;
+                let stamp = Time::from_nanos(now_ns() as i64);
+                let report = lock(&shared.diag).report(stamp, p.diagnostics_period_s, &p.node_name);
+                if let Some(rec) = &rec {
+                    rec.send(
+                        &p.topics.diagnostics,
+                        BagQos::reliable(10),
+                        now_ns(),
+                        &report,
+                    );
+                }
+                if let Err(e) = diag_pub.publish(report) {
+                    tracing::warn!("publishing diagnostics: {e:?}");
+                }
+            }
+        }));
+    }
+    tracing::info!(
+        node = %format!("{}/{}", p.namespace.trim_end_matches('/'), p.node_name),
+        range = ?dds::effective_range(&p),
+        image = %p.topics.image,
+        flow = %p.topics.flow,
+        "node running"
+    );
+    wait_for_stop(opts.duration).await?;
+    tracing::info!("stopping");
+    shared.stop.store(true, Ordering::SeqCst);
+    shared.ready.notify_all();
+    for t in &tasks {
+        t.abort();
+    }
+    for t in tasks {
+        let _ = t.await;
+    }
+    drop(rec);
+    let model = tokio::task::spawn_blocking(move || model.join()).await?;
+    if model.is_err() {
+        tracing::error!("model thread panicked");
+    }
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
+    let d = lock(&shared.diag);
+    let lat = d.latency_total();
+    tracing::info!(
+        frames = d.frames_in,
+        forecasts = d.forecasts_out,
+        latency_p50_ms = format!("{:.1}", lat.p50 * 1e3),
+        latency_p99_ms = format!("{:.1}", lat.p99 * 1e3),
+        "node stopped"
+    );
+    Ok(())
+}
+
+async fn wait_for_stop(duration: Option<Duration>) -> Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
+    let mut int = signal(SignalKind::interrupt()).context("SIGINT handler")?;
+    let timer = async {
+        match duration {
+            Some(d) => tokio::time::sleep(d).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = term.recv() => {},
+        _ = int.recv() => {},
+        _ = timer => {},
+    }
+    Ok(())
+}
+
+/// Queues a frame for the model; beyond `max` the oldest is dropped and the window restarts.
+fn enqueue(shared: &Shared, frame: Prepared, max: usize) {
+    let mut q = lock(&shared.queue);
+    q.frames.push_back(frame);
+    while q.frames.len() > max {
+        if let Some(old) = q.frames.pop_front() {
+            q.broken = true;
+            lock(&shared.diag).count(
+                Reason::QueueOverflow,
+                format!(
+                    "frame at {} ns dropped: model queue full ({max})",
+                    old.stamp_ns
+                ),
+            );
+        }
+    }
+    drop(q);
+    shared.ready.notify_one();
+}
+
+type OutputPublishers = BTreeMap<usize, (Publisher<Image>, Publisher<DepthForecast>)>;
+
+fn model_thread(
+    mut backend: Backend,
+    outputs: OutputPublishers,
+    shared: Arc<Shared>,
+    p: &NodeParams,
+    rec: Option<RecordSender>,
+) {
+    let mut ipc = if p.ipc.enabled {
+        let cfg = ServiceConfig {
+            buffer: p.ipc.buffer,
+            max_subscribers: p.ipc.max_subscribers,
+        };
+        match IpcOutputs::new(&p.horizons, &cfg) {
+            Ok(i) => Some(i),
+            Err(e) => {
+                tracing::error!("iceoryx2 outputs disabled: {e:#}");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
+    loop {
+        let (mut frames, broken) = {
+            let mut q = lock(&shared.queue);
+            while q.frames.is_empty() && !shared.stop.load(Ordering::SeqCst) {
+                q = shared.ready.wait(q).unwrap_or_else(|e| e.into_inner());
+            }
+            if shared.stop.load(Ordering::SeqCst) {
+                return;
+            }
+            let broken = std::mem::take(&mut q.broken);
+            (std::mem::take(&mut q.frames), broken)
+        };
+        if broken {
+            if let Some(f) = frames.front_mut() {
+                f.reset = true;
+            }
+        }
+        let n = frames.len();
+        for (i, frame) in frames.into_iter().enumerate() {
+            let newest = i + 1 == n;
+            if !newest && backend.forecaster.ready() {
+                lock(&shared.diag).count(
+                    Reason::SkippedBehind,
+                    format!(
+                        "frame at {} ns encoded but not forecast: model behind by {} frames",
+                        frame.stamp_ns,
+                        n - 1 - i
+                    ),
+                );
+            }
+            let done = backend.process(&frame, newest);
+            let mut diag = lock(&shared.diag);
+            for (reason, detail) in done.dropped {
+                diag.count(reason, detail);
+            }
+            drop(diag);
+            for f in &done.outputs {
+                if let Some((pi, pf)) = outputs.get(&f.k) {
+                    let img = f.image_msg();
+                    let fc = f.forecast_msg();
+                    if let Some(rec) = &rec {
+                        let t = now_ns();
+                        rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
+                        rec.send(&p.topics.forecast(f.k), out_bag_qos.clone(), t, &fc);
+                    }
+                    if let Err(e) = pi.publish(img) {
+                        tracing::warn!("publishing {}: {e:?}", p.topics.depth(f.k));
+                    }
+                    if let Err(e) = pf.publish(fc) {
+                        tracing::warn!("publishing {}: {e:?}", p.topics.forecast(f.k));
+                    }
+                }
+                if let Some(i) = &mut ipc {
+                    if let Err(e) = i.publish(f) {
+                        tracing::warn!("iceoryx2: {e:#}");
+                    }
+                }
+                lock(&shared.diag).forecast_out(f.received.elapsed().as_secs_f64());
+            }
+        }
+    }
+}
+
+/// Types whose schema the node uses, for `--print-params` style listings and tests.
+pub fn message_types() -> [&'static defnet_msgs::MessageType; 4] {
+    [
+        Image::TYPE,
+        CameraInfo::TYPE,
+        DepthForecast::TYPE,
+        DiagnosticArray::TYPE,
+    ]
+}

@@ -1,0 +1,261 @@
+#!/usr/bin/env python3
+"""An independent ROS 2 peer for defnet's DDS test: Cyclone DDS through its Python binding.
+
+Test tooling only (the product is Rust). Used by tests/node_dds.rs inside a network namespace
+that holds only `lo`:
+
+  serve --bag PATH --rate HZ --wait S --linger S [--bad-cdr N]
+      Publishes the bag's /camera/camera_info, /camera/image_raw and /camera/flow over DDS
+      at HZ frames per second (after waiting up to S seconds for defnet's subscriptions), and
+      meanwhile receives /defnet/forecast/k5, /defnet/forecast/k10, /defnet/depth/k5 and
+      /diagnostics, then lingers S seconds for the last outputs. With --bad-cdr N it first
+      sends N samples on /camera/image_raw whose bytes do not decode as sensor_msgs/Image.
+      Prints a JSON report: what it sent and, per output topic, what it received.
+
+Types are declared here from the ROS 2 .msg definitions with the DDS names rmw uses
+(`pkg::msg::dds_::Type_`), on unkeyed topics `rt/<name>`, XCDR1 data representation.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+from cyclonedds.core import Policy, Qos
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import array, float32, float64, int32, sequence, uint8, uint32
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+    header: Header
+    height: uint32
+    width: uint32
+    encoding: str
+    is_bigendian: uint8
+    step: uint32
+    data: sequence[uint8]
+
+
+@dataclass
+class NotAnImage(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+    """Same DDS type name, other layout: its bytes are malformed CDR for a real Image reader."""
+    height: uint32
+
+
+@dataclass
+class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
+    x_offset: uint32
+    y_offset: uint32
+    height: uint32
+    width: uint32
+    do_rectify: bool
+
+
+@dataclass
+class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
+    header: Header
+    height: uint32
+    width: uint32
+    distortion_model: str
+    d: sequence[float64]
+    k: array[float64, 9]
+    r: array[float64, 9]
+    p: array[float64, 12]
+    binning_x: uint32
+    binning_y: uint32
+    roi: RegionOfInterest
+
+
+@dataclass
+class DepthForecast(IdlStruct, typename="defnet_msgs::msg::dds_::DepthForecast_"):
+    header: Header
+    source_stamp: Time
+    horizon_frames: uint32
+    horizon_sec: float64
+    depth: Image
+    min_depth: float32
+    max_depth: float32
+    scale_mode: uint8
+    model_id: str
+
+
+@dataclass
+class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
+    key: str
+    value: str
+
+
+@dataclass
+class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
+    level: uint8
+    name: str
+    message: str
+    hardware_id: str
+    values: sequence[KeyValue]
+
+
+@dataclass
+class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
+    header: Header
+    status: sequence[DiagnosticStatus]
+
+
+def qos(reliable=False, depth=5):
+    rel = Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)) if reliable else Policy.Reliability.BestEffort
+    return Qos(
+        rel,
+        Policy.Durability.Volatile,
+        Policy.History.KeepLast(depth),
+        Policy.DataRepresentation(use_cdrv0_representation=True),
+    )
+
+
+def header(h):
+    return Header(stamp=Time(sec=int(h.stamp.sec), nanosec=int(h.stamp.nanosec)), frame_id=h.frame_id)
+
+
+def read_bag(path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    from pathlib import Path
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    out = []
+    with AnyReader([Path(path)], default_typestore=store) as reader:
+        wanted = [c for c in reader.connections
+                  if c.topic in ("/camera/image_raw", "/camera/flow", "/camera/camera_info")]
+        for conn, t, raw in reader.messages(connections=wanted):
+            out.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+def to_dds(topic, m):
+    if topic == "/camera/camera_info":
+        r = m.roi
+        return CameraInfo(
+            header=header(m.header), height=int(m.height), width=int(m.width),
+            distortion_model=m.distortion_model, d=[float(x) for x in m.d],
+            k=[float(x) for x in m.k], r=[float(x) for x in m.r], p=[float(x) for x in m.p],
+            binning_x=int(m.binning_x), binning_y=int(m.binning_y),
+            roi=RegionOfInterest(int(r.x_offset), int(r.y_offset), int(r.height), int(r.width),
+                                 bool(r.do_rectify)))
+    return Image(header=header(m.header), height=int(m.height), width=int(m.width),
+                 encoding=m.encoding, is_bigendian=int(m.is_bigendian), step=int(m.step),
+                 data=m.data.tobytes())
+
+
+def serve(args):
+    dp = DomainParticipant(int(os.environ.get("ROS_DOMAIN_ID", "0")))
+    sensor = qos(False, 5)
+    w_img = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=sensor)
+    w_flow = DataWriter(dp, Topic(dp, "rt/camera/flow", Image), qos=sensor)
+    w_info = DataWriter(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=sensor)
+    readers = {
+        "/defnet/forecast/k5": DataReader(dp, Topic(dp, "rt/defnet/forecast/k5", DepthForecast), qos=qos(False, 50)),
+        "/defnet/forecast/k10": DataReader(dp, Topic(dp, "rt/defnet/forecast/k10", DepthForecast), qos=qos(False, 50)),
+        "/defnet/depth/k5": DataReader(dp, Topic(dp, "rt/defnet/depth/k5", Image), qos=qos(False, 50)),
+        "/diagnostics": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=qos(True, 50)),
+    }
+    received = {k: [] for k in readers}
+
+    def poll():
+        for name, r in readers.items():
+            for s in r.take(N=100):
+                if not hasattr(s, "header"):
+                    continue  # an invalid-data sample (e.g. writer disposal)
+                if name == "/diagnostics":
+                    st = s.status[0]
+                    received[name].append({"level": int(st.level), "message": st.message,
+                                           "values": {kv.key: kv.value for kv in st.values}})
+                    continue
+                img = s.depth if name.startswith("/defnet/forecast") else s
+                depths = [x for x in memoryview(bytes(img.data)).cast("f")]
+                finite = [d for d in depths if d == d]
+                entry = {
+                    "stamp_ns": img.header.stamp.sec * 10**9 + img.header.stamp.nanosec,
+                    "frame_id": img.header.frame_id, "width": img.width, "height": img.height,
+                    "encoding": img.encoding, "min": min(finite) if finite else None,
+                    "max": max(finite) if finite else None, "received": time.time(),
+                }
+                if name.startswith("/defnet/forecast"):
+                    entry.update(source_ns=s.source_stamp.sec * 10**9 + s.source_stamp.nanosec,
+                                 k=int(s.horizon_frames), horizon_sec=s.horizon_sec,
+                                 scale_mode=int(s.scale_mode), model_id=s.model_id)
+                received[name].append(entry)
+
+    # Wait for defnet's readers to match our writers.
+    t0 = time.time()
+    while time.time() - t0 < args.wait:
+        if all(len(w.get_matched_subscriptions()) > 0 for w in (w_img, w_flow, w_info)):
+            break
+        time.sleep(0.1)
+    matched = {n: len(w.get_matched_subscriptions()) for n, w in
+               (("image", w_img), ("flow", w_flow), ("camera_info", w_info))}
+    time.sleep(0.5)
+    if args.bad_cdr:
+        w_bad = DataWriter(dp, Topic(dp, "rt/camera/image_raw", NotAnImage), qos=sensor)
+        time.sleep(1.0)
+        for i in range(args.bad_cdr):
+            w_bad.write(NotAnImage(height=7))
+            time.sleep(0.05)
+    msgs = read_bag(args.bag)
+    sent = {"image": 0, "flow": 0, "camera_info": 0}
+    frame_period = 1.0 / args.rate
+    next_t = time.time()
+    stamps = []
+    for topic, _t, m in msgs:
+        if topic == "/camera/image_raw":
+            # Pace by frames: one image (with its flow and info) per period.
+            now = time.time()
+            if next_t > now:
+                time.sleep(next_t - now)
+            next_t += frame_period
+            stamps.append(int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec))
+        d = to_dds(topic, m)
+        {"/camera/image_raw": w_img, "/camera/flow": w_flow, "/camera/camera_info": w_info}[topic].write(d)
+        sent[topic.rsplit("/", 1)[1].replace("image_raw", "image")] += 1
+        poll()
+    end = time.time() + args.linger
+    while time.time() < end:
+        poll()
+        time.sleep(0.02)
+    poll()
+    print(json.dumps({"matched": matched, "sent": sent, "image_stamps": stamps,
+                      "received": received}))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("serve")
+    s.add_argument("--bag", required=True)
+    s.add_argument("--rate", type=float, default=10.0)
+    s.add_argument("--wait", type=float, default=20.0)
+    s.add_argument("--linger", type=float, default=5.0)
+    s.add_argument("--bad-cdr", type=int, default=0)
+    args = ap.parse_args()
+    serve(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
