@@ -9,6 +9,7 @@ pub mod diagnostics;
 pub mod frontend;
 pub mod outputs;
 pub mod params;
+pub mod queue;
 pub mod sync;
 
 use crate::model::forecaster::Forecaster;

@@ -8,8 +8,9 @@ use super::recorder::{RecordSender, Recorder};
 use crate::bag::QosProfile as BagQos;
 use crate::pipeline::backend::Backend;
 use crate::pipeline::diagnostics::{Diagnostics, Reason};
-use crate::pipeline::frontend::{Frontend, Prepared};
+use crate::pipeline::frontend::Frontend;
 use crate::pipeline::params::{NodeParams, QosParam};
+use crate::pipeline::queue::{process_batch, FrameQueue};
 use crate::pipeline::{frontend_for, load_backend};
 use anyhow::{Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
@@ -20,7 +21,7 @@ use defnet_msgs::sensor_msgs::{CameraInfo, Image};
 use defnet_msgs::RosMessage;
 use futures::StreamExt;
 use ros2_client::{Publisher, Subscription};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -39,16 +40,9 @@ pub struct RunOptions {
 struct Shared {
     front: Mutex<Frontend>,
     diag: Mutex<Diagnostics>,
-    queue: Mutex<Queue>,
+    queue: Mutex<FrameQueue>,
     ready: Condvar,
     stop: AtomicBool,
-}
-
-#[derive(Default)]
-struct Queue {
-    frames: VecDeque<Prepared>,
-    /// Frames were dropped: the next one must restart the window.
-    broken: bool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -85,7 +79,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     let shared = Arc::new(Shared {
         front: Mutex::new(frontend_for(&p, &backend)),
         diag: Mutex::new(Diagnostics::new()),
-        queue: Mutex::new(Queue::default()),
+        queue: Mutex::new(FrameQueue::new(p.max_queue)),
         ready: Condvar::new(),
         stop: AtomicBool::new(false),
     });
@@ -140,7 +134,6 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         (flow_sub, p.topics.flow.clone(), true),
     ] {
         let (shared, rec, in_bag_qos) = (shared.clone(), rec.clone(), in_bag_qos.clone());
-        let max_queue = p.max_queue;
         tasks.push(tokio::spawn(async move {
             let mut stream = std::pin::pin!(sub.async_stream());
             while let Some(r) = stream.next().await {
@@ -160,7 +153,10 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                             }
                         };
                         if let Some(f) = frame {
-                            enqueue(&shared, f, max_queue);
+                            let mut diag = lock(&shared.diag);
+                            lock(&shared.queue).push(f, &mut diag);
+                            drop(diag);
+                            shared.ready.notify_one();
                         }
                     }
                     Err(e) => lock(&shared.diag).count(
@@ -181,8 +177,9 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                         if let Some(rec) = &rec {
                             rec.send(&topic, in_bag_qos.clone(), now_ns(), &msg);
                         }
-                        let mut diag = lock(&shared.diag);
-                        lock(&shared.front).camera_info_in(msg, &mut diag);
+                        // Lock order everywhere: front, then diag, then queue.
+                        let mut front = lock(&shared.front);
+                        front.camera_info_in(msg, &mut lock(&shared.diag));
                     }
                     Err(e) => lock(&shared.diag).count(
                         Reason::MalformedCdr,
@@ -271,26 +268,6 @@ async fn wait_for_stop(duration: Option<Duration>) -> Result<()> {
     Ok(())
 }
 
-/// Queues a frame for the model; beyond `max` the oldest is dropped and the window restarts.
-fn enqueue(shared: &Shared, frame: Prepared, max: usize) {
-    let mut q = lock(&shared.queue);
-    q.frames.push_back(frame);
-    while q.frames.len() > max {
-        if let Some(old) = q.frames.pop_front() {
-            q.broken = true;
-            lock(&shared.diag).count(
-                Reason::QueueOverflow,
-                format!(
-                    "frame at {} ns dropped: model queue full ({max})",
-                    old.stamp_ns
-                ),
-            );
-        }
-    }
-    drop(q);
-    shared.ready.notify_one();
-}
-
 type OutputPublishers = BTreeMap<usize, (Publisher<Image>, Publisher<DepthForecast>)>;
 
 fn model_thread(
@@ -317,64 +294,47 @@ fn model_thread(
     };
     let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
     loop {
-        let (mut frames, broken) = {
+        let frames = {
             let mut q = lock(&shared.queue);
-            while q.frames.is_empty() && !shared.stop.load(Ordering::SeqCst) {
+            while q.is_empty() && !shared.stop.load(Ordering::SeqCst) {
                 q = shared.ready.wait(q).unwrap_or_else(|e| e.into_inner());
             }
             if shared.stop.load(Ordering::SeqCst) {
                 return;
             }
-            let broken = std::mem::take(&mut q.broken);
-            (std::mem::take(&mut q.frames), broken)
+            q.take()
         };
-        if broken {
-            if let Some(f) = frames.front_mut() {
-                f.reset = true;
-            }
-        }
-        let n = frames.len();
-        for (i, frame) in frames.into_iter().enumerate() {
-            let newest = i + 1 == n;
-            if !newest && backend.forecaster.ready() {
-                lock(&shared.diag).count(
-                    Reason::SkippedBehind,
-                    format!(
-                        "frame at {} ns encoded but not forecast: model behind by {} frames",
-                        frame.stamp_ns,
-                        n - 1 - i
-                    ),
-                );
-            }
-            let done = backend.process(&frame, newest);
+        let done = process_batch(&mut backend, frames, &mut |r, d| {
+            lock(&shared.diag).count(r, d)
+        });
+        {
             let mut diag = lock(&shared.diag);
             for (reason, detail) in done.dropped {
                 diag.count(reason, detail);
             }
-            drop(diag);
-            for f in &done.outputs {
-                if let Some((pi, pf)) = outputs.get(&f.k) {
-                    let img = f.image_msg();
-                    let fc = f.forecast_msg();
-                    if let Some(rec) = &rec {
-                        let t = now_ns();
-                        rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
-                        rec.send(&p.topics.forecast(f.k), out_bag_qos.clone(), t, &fc);
-                    }
-                    if let Err(e) = pi.publish(img) {
-                        tracing::warn!("publishing {}: {e:?}", p.topics.depth(f.k));
-                    }
-                    if let Err(e) = pf.publish(fc) {
-                        tracing::warn!("publishing {}: {e:?}", p.topics.forecast(f.k));
-                    }
+        }
+        for f in &done.outputs {
+            if let Some((pi, pf)) = outputs.get(&f.k) {
+                let img = f.image_msg();
+                let fc = f.forecast_msg();
+                if let Some(rec) = &rec {
+                    let t = now_ns();
+                    rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
+                    rec.send(&p.topics.forecast(f.k), out_bag_qos.clone(), t, &fc);
                 }
-                if let Some(i) = &mut ipc {
-                    if let Err(e) = i.publish(f) {
-                        tracing::warn!("iceoryx2: {e:#}");
-                    }
+                if let Err(e) = pi.publish(img) {
+                    tracing::warn!("publishing {}: {e:?}", p.topics.depth(f.k));
                 }
-                lock(&shared.diag).forecast_out(f.received.elapsed().as_secs_f64());
+                if let Err(e) = pf.publish(fc) {
+                    tracing::warn!("publishing {}: {e:?}", p.topics.forecast(f.k));
+                }
             }
+            if let Some(i) = &mut ipc {
+                if let Err(e) = i.publish(f) {
+                    tracing::warn!("iceoryx2: {e:#}");
+                }
+            }
+            lock(&shared.diag).forecast_out(f.received.elapsed().as_secs_f64());
         }
     }
 }

@@ -1,0 +1,375 @@
+//! `defnet replay`: the golden regression on the bundled bag, determinism, bags of other
+//! sizes, output bags that independent readers accept, and parameter validation.
+
+mod common;
+
+use common::{defnet, repo, rosbag_tool};
+use defnet::bag::{BagReader, BagWriter, MessageFilter};
+use defnet::model::scale::{fit_ground, GroundFitOptions};
+use defnet::pipeline::params::{NodeParams, OutputResolution, ScaleParam};
+use defnet::replay::compare::{compare, Tolerance};
+use defnet::replay::{replay, ReplayOptions};
+use defnet_msgs::image::Encoding;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::RosMessage;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn ci_params() -> NodeParams {
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).expect("ci.yaml");
+    p.weights = repo().join("models");
+    p
+}
+
+fn counts(bag: &Path) -> BTreeMap<String, usize> {
+    let mut c = BTreeMap::new();
+    for m in BagReader::open(bag).unwrap().messages(MessageFilter::all()) {
+        *c.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+    }
+    c
+}
+
+const PREFIXES: [&str; 2] = ["/defnet/depth", "/defnet/forecast"];
+
+#[test]
+fn golden_replay_of_the_bundled_bag() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let o = defnet()
+        .current_dir(repo())
+        .args([
+            "replay",
+            "bags/sample",
+            "--params",
+            "launch-configs/ci.yaml",
+            "--out",
+        ])
+        .arg(&out)
+        .args(["--compare", "bags/golden/sample_forecasts.mcap"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("replay matches the expected bag"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("forecasts k5: 61, k10: 61"), "{stdout}");
+    // The output holds every input topic plus the forecasts and diagnostics.
+    let c = counts(&out);
+    for t in [
+        "/camera/image_raw",
+        "/camera/flow",
+        "/camera/depth_gt",
+        "/tf",
+    ] {
+        assert_eq!(c[t], 70, "{t}");
+    }
+    assert_eq!(c["/defnet/forecast/k5"], 61);
+    assert!(c["/diagnostics"] >= 7);
+}
+
+#[test]
+fn compare_fails_on_a_changed_forecast() {
+    let golden = repo().join("bags/golden/sample_forecasts.mcap");
+    let dir = tempfile::tempdir().unwrap();
+    let changed = dir.path().join("changed.mcap");
+    // Copy the golden bag, adding 5 cm to one pixel of one forecast.
+    let reader = BagReader::open(&golden).unwrap();
+    let mut w = BagWriter::create(&changed).unwrap();
+    let mut ids = BTreeMap::new();
+    let mut done = false;
+    for m in reader.messages(MessageFilter::all()) {
+        let m = m.unwrap();
+        let id = *ids
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
+        let mut data = m.data.clone();
+        if !done && m.channel.topic == "/defnet/depth/k10" {
+            let mut img: Image = m.decode().unwrap();
+            let mut v = img.to_f32(Encoding::F32C1).unwrap();
+            v[1000] += 0.05;
+            img = Image::from_f32(
+                img.header.clone(),
+                img.width,
+                img.height,
+                Encoding::F32C1,
+                &v,
+            )
+            .unwrap();
+            data = img.to_cdr().unwrap();
+            done = true;
+        }
+        w.write_cdr(id, m.log_time, m.publish_time, &data).unwrap();
+    }
+    w.finish().unwrap();
+    let c = compare(&changed, &golden, &PREFIXES, Tolerance::default()).unwrap();
+    assert!(!c.ok(), "{}", c.text());
+    let d = &c.topics["/defnet/depth/k10"];
+    assert_eq!(d.value_mismatches, 1);
+    assert!((d.max_abs_diff - 0.05).abs() < 1e-3, "{}", d.max_abs_diff);
+    assert!(c.topics["/defnet/depth/k5"].ok());
+    // And through the command line: a regression exits non-zero.
+    let o = defnet()
+        .current_dir(repo())
+        .args([
+            "replay",
+            "bags/sample",
+            "--params",
+            "launch-configs/ci.yaml",
+            "--outputs-only",
+        ])
+        .arg("--out")
+        .arg(dir.path().join("out.mcap"))
+        .arg("--compare")
+        .arg(&changed)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(String::from_utf8_lossy(&o.stdout).contains("REGRESSION"));
+}
+
+#[test]
+fn replay_is_bit_identical_run_to_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = ci_params();
+    let run = |name: &str| {
+        let out = dir.path().join(name);
+        let opts = ReplayOptions {
+            out: out.clone(),
+            rate: None,
+            outputs_only: true,
+        };
+        replay(&repo().join("bags/sample"), &p, &opts).unwrap();
+        out
+    };
+    let (a, b) = (run("a.mcap"), run("b.mcap"));
+    let exact = Tolerance { abs: 0.0, rel: 0.0 };
+    let c = compare(&a, &b, &PREFIXES, exact).unwrap();
+    assert!(c.ok(), "{}", c.text());
+    assert_eq!(c.topics.len(), 4);
+}
+
+#[test]
+fn replay_takes_bags_of_other_sizes_and_intrinsics() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("wide");
+    let o = defnet()
+        .args([
+            "synth", "--width", "200", "--height", "96", "--frames", "20", "--seed", "7",
+        ])
+        .arg("--out")
+        .arg(&bag)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut p = ci_params();
+    p.output_resolution = OutputResolution::Camera;
+    let out = dir.path().join("out.mcap");
+    let s = replay(
+        &bag,
+        &p,
+        &ReplayOptions {
+            out: out.clone(),
+            rate: None,
+            outputs_only: false,
+        },
+    )
+    .unwrap();
+    // 20 frames, a window spanning 10: forecasts from the 10th frame on.
+    assert_eq!(s.forecasts[&5], 11);
+    assert_eq!(s.forecasts[&10], 11);
+    assert!(s.counters.is_empty(), "{:?}", s.counters);
+    let mut seen = 0;
+    for m in BagReader::open(&out)
+        .unwrap()
+        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+    {
+        let img: Image = m.unwrap().decode().unwrap();
+        assert_eq!(
+            (img.width, img.height, img.encoding.as_str()),
+            (200, 96, "32FC1")
+        );
+        let v = img.to_f32(Encoding::F32C1).unwrap();
+        assert!(v
+            .iter()
+            .all(|d| d.is_finite() && (0.09..=100.1).contains(d)));
+        seen += 1;
+    }
+    assert_eq!(seen, 11);
+    // Targets t+5 inside the bag: frames 10..15 of 20.
+    let (m, n) = s.accuracy[&5];
+    assert_eq!(n, 6);
+    assert!(m.abs_rel < 1.0, "{m:?}");
+}
+
+#[test]
+fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    replay(
+        &repo().join("bags/sample"),
+        &ci_params(),
+        &ReplayOptions {
+            out: out.clone(),
+            rate: None,
+            outputs_only: false,
+        },
+    )
+    .unwrap();
+    let r = rosbag_tool(&["summary", "--bag", out.to_str().unwrap()]);
+    for (topic, n) in [
+        ("/defnet/forecast/k5", 61),
+        ("/defnet/depth/k10", 61),
+        ("/camera/image_raw", 70),
+    ] {
+        assert_eq!(r["rosbags"][topic], n, "{r}");
+        assert_eq!(r["mcap_ros2"][topic], n, "{r}");
+    }
+    assert_eq!(
+        r["types"]["/defnet/forecast/k5"],
+        "defnet_msgs/msg/DepthForecast"
+    );
+    assert_eq!(
+        r["types"]["/diagnostics"],
+        "diagnostic_msgs/msg/DiagnosticArray"
+    );
+}
+
+#[test]
+fn params_files_are_validated() {
+    let ok = NodeParams::from_yaml(
+        "/robot/defnet_front:\n  ros__parameters:\n    horizons: [5]\n    qos.depth: 3\n    discovery: {range: localhost}\n",
+    )
+    .unwrap();
+    assert_eq!(
+        (ok.node_name.as_str(), ok.namespace.as_str()),
+        ("defnet_front", "/robot")
+    );
+    assert_eq!((ok.horizons.clone(), ok.qos.depth), (vec![5], 3));
+    let any =
+        NodeParams::from_yaml("/**:\n  ros__parameters:\n    scale_mode: camera_height\n").unwrap();
+    assert_eq!(
+        (any.node_name.as_str(), any.scale_mode),
+        ("defnet", ScaleParam::CameraHeight)
+    );
+    for (text, needle) in [
+        (
+            "defnet:\n  ros__parameters:\n    horizon: [5]\n",
+            "unknown field `horizon`",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    device: tpu\n",
+            "unknown variant `tpu`",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    qos: {depht: 3}\n",
+            "unknown field `depht`",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    horizons: []\n",
+            "horizons",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    sync_tolerance_ms: -1\n",
+            "sync_tolerance_ms",
+        ),
+        ("defnet:\n  horizons: [5]\n", "ros__parameters"),
+        (
+            "a:\n  ros__parameters: {}\nb:\n  ros__parameters: {}\n",
+            "exactly one node",
+        ),
+    ] {
+        let e = format!("{:#}", NodeParams::from_yaml(text).unwrap_err());
+        assert!(e.contains(needle), "{text:?}: {e}");
+    }
+    // Every shipped config parses, and confines discovery to this host.
+    for f in ["live.yaml", "replay.yaml", "ci.yaml"] {
+        let p = NodeParams::from_file(&repo().join("launch-configs").join(f)).unwrap();
+        assert_eq!(
+            p.discovery.range,
+            defnet::pipeline::params::DiscoveryRange::Localhost,
+            "{f}"
+        );
+    }
+    // --print-params round-trips.
+    let o = defnet()
+        .current_dir(repo())
+        .args([
+            "node",
+            "--params",
+            "launch-configs/live.yaml",
+            "--print-params",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let printed = NodeParams::from_yaml(&String::from_utf8_lossy(&o.stdout)).unwrap();
+    let live = NodeParams::from_file(&repo().join("launch-configs/live.yaml")).unwrap();
+    assert_eq!(printed, live);
+}
+
+#[test]
+fn ground_plane_fit_recovers_the_camera_height() {
+    // The bundled drive's camera is 1.65 m above the road (plus a small bounce).
+    let bag = repo().join("bags/sample");
+    let reader = BagReader::open(&bag).unwrap();
+    let info: CameraInfo = reader
+        .messages(MessageFilter::all().topics(["/camera/camera_info"]))
+        .next()
+        .unwrap()
+        .unwrap()
+        .decode()
+        .unwrap();
+    let (fx, fy, cx, cy) = info.intrinsics();
+    let mut heights = Vec::new();
+    for m in reader
+        .messages(MessageFilter::all().topics(["/camera/depth_gt"]))
+        .step_by(7)
+    {
+        let d: Image = m.unwrap().decode().unwrap();
+        let v = d.to_f32(Encoding::F32C1).unwrap();
+        let fit = fit_ground(
+            &v,
+            d.width as usize,
+            d.height as usize,
+            [fx, fy, cx, cy],
+            &GroundFitOptions::default(),
+        )
+        .expect("ground found");
+        heights.push(fit.height);
+        // Scaling the depth scales the fitted height.
+        let half: Vec<f32> = v.iter().map(|x| x * 0.5).collect();
+        let f2 = fit_ground(
+            &half,
+            d.width as usize,
+            d.height as usize,
+            [fx, fy, cx, cy],
+            &GroundFitOptions::default(),
+        )
+        .unwrap();
+        assert!((f2.height - fit.height * 0.5).abs() < 1e-3 * fit.height);
+    }
+    for h in &heights {
+        assert!((h - 1.65).abs() < 0.1, "{heights:?}");
+    }
+    // No ground: a wall everywhere.
+    let wall = vec![5.0f32; 128 * 64];
+    assert!(fit_ground(
+        &wall,
+        128,
+        64,
+        [fx, fy, cx, cy],
+        &GroundFitOptions::default()
+    )
+    .is_none());
+}
