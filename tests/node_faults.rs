@@ -1,1 +1,397 @@
+//! Bad input and faults, through the node's pipeline (the same code the live node runs):
+//! each case is dropped or repaired with a diagnostics counter, and good frames after it
+//! still produce forecasts.
 
+mod common;
+
+use common::repo;
+use defnet::bag::{BagReader, BagWriter, MessageFilter};
+use defnet::pipeline::diagnostics::Reason;
+use defnet::pipeline::params::NodeParams;
+use defnet::pipeline::queue::{process_batch, FrameQueue};
+use defnet::pipeline::{Input, Pipeline};
+use defnet::replay::{replay, ReplayOptions};
+use defnet_msgs::builtin_interfaces::Time;
+use defnet_msgs::image::Encoding;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+struct Drive {
+    info: CameraInfo,
+    /// (image, flow) per frame, in order.
+    frames: Vec<(Image, Image)>,
+}
+
+fn drive() -> Drive {
+    let r = BagReader::open(repo().join("bags/sample")).unwrap();
+    let mut info = None;
+    let mut images = BTreeMap::new();
+    let mut flows = BTreeMap::new();
+    for m in r.messages(MessageFilter::all()) {
+        let m = m.unwrap();
+        match m.channel.topic.as_str() {
+            "/camera/camera_info" => info = Some(m.decode::<CameraInfo>().unwrap()),
+            "/camera/image_raw" => {
+                let i: Image = m.decode().unwrap();
+                images.insert(i.header.stamp.as_nanos(), i);
+            }
+            "/camera/flow" => {
+                let i: Image = m.decode().unwrap();
+                flows.insert(i.header.stamp.as_nanos(), i);
+            }
+            _ => {}
+        }
+    }
+    Drive {
+        info: info.unwrap(),
+        frames: images
+            .into_iter()
+            .map(|(s, i)| (i, flows.remove(&s).unwrap()))
+            .collect(),
+    }
+}
+
+fn pipeline() -> Pipeline {
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    p.weights = repo().join("models");
+    Pipeline::new(&p).unwrap()
+}
+
+/// Feeds camera_info (once) and the frames; returns forecasts per frame index.
+fn feed(p: &mut Pipeline, info: Option<&CameraInfo>, frames: &[(Image, Image)]) -> Vec<usize> {
+    if let Some(i) = info {
+        p.handle(Input::CameraInfo(Box::new(i.clone())), Instant::now());
+    }
+    frames
+        .iter()
+        .map(|(i, f)| {
+            p.handle(Input::Image(i.clone()), Instant::now());
+            p.handle(Input::Flow(f.clone()), Instant::now()).len()
+        })
+        .collect()
+}
+
+fn total(v: &[usize]) -> usize {
+    v.iter().sum()
+}
+
+/// A clean run of `n` frames forecasts both horizons from the 10th frame on.
+fn clean_forecasts(n: usize) -> usize {
+    2 * n.saturating_sub(9)
+}
+
+fn restamp(f: &(Image, Image), ns: i64) -> (Image, Image) {
+    let (mut i, mut fl) = f.clone();
+    i.header.stamp = Time::from_nanos(ns);
+    fl.header.stamp = Time::from_nanos(ns);
+    (i, fl)
+}
+
+#[test]
+fn wrong_encodings_are_dropped_and_counted() {
+    let d = drive();
+    let mut p = pipeline();
+    let mut frames = d.frames[..20].to_vec();
+    frames[12].0.encoding = "rgb16".into(); // known encoding, not one we take
+    frames[13].1.encoding = "32FC1".into(); // flow as a depth image
+    frames[14].0.encoding = "yuv_weird".into(); // unknown
+    let out = feed(&mut p, Some(&d.info), &frames);
+    assert_eq!(p.diag.get(Reason::WrongEncoding), 3);
+    // Frames 12-14 are lost; the gap of 4 frame periods is shorter than the window, so the
+    // window continues and frames 15.. forecast.
+    assert_eq!(out[12..15], [0, 0, 0]);
+    assert!(out[15..].iter().all(|&n| n == 2), "{out:?}");
+}
+
+#[test]
+fn wrong_sizes_and_steps_are_dropped_and_counted() {
+    let d = drive();
+    let mut p = pipeline();
+    let mut frames = d.frames[..20].to_vec();
+    frames[11].0.data.truncate(100); // data shorter than step * height
+    frames[12].0.step = 10; // step smaller than a row
+    frames[13].1.height += 1; // claims a row it does not carry
+    let out = feed(&mut p, Some(&d.info), &frames);
+    assert_eq!(p.diag.get(Reason::BadSize), 3, "{:?}", p.diag.counts);
+    assert!(out[14..].iter().all(|&n| n == 2), "{out:?}");
+}
+
+#[test]
+fn image_and_flow_of_different_resolutions() {
+    let d = drive();
+    let mut p = pipeline();
+    let mut frames = d.frames[..20].to_vec();
+    // A half-size flow field for frame 12.
+    let f = &frames[12].1;
+    let v = f.to_f32(Encoding::F32C2).unwrap();
+    let (w, h) = (f.width as usize, f.height as usize);
+    let half: Vec<f32> = (0..h / 2)
+        .flat_map(|y| (0..w / 2).flat_map(move |x| [2 * y * w + 2 * x, 2 * y * w + 2 * x]))
+        .enumerate()
+        .map(|(i, px)| v[px * 2 + i % 2])
+        .collect();
+    frames[12].1 = Image::from_f32(
+        f.header.clone(),
+        f.width / 2,
+        f.height / 2,
+        Encoding::F32C2,
+        &half,
+    )
+    .unwrap();
+    let out = feed(&mut p, Some(&d.info), &frames);
+    assert_eq!(p.diag.get(Reason::ResolutionMismatch), 1);
+    assert_eq!(out[12], 0);
+    assert!(out[13..].iter().all(|&n| n == 2), "{out:?}");
+}
+
+#[test]
+fn nan_and_inf_flow_is_repaired_and_counted() {
+    let d = drive();
+    let mut p = pipeline();
+    let mut frames = d.frames[..16].to_vec();
+    let f = &frames[10].1;
+    let mut v = f.to_f32(Encoding::F32C2).unwrap();
+    for (i, x) in v.iter_mut().enumerate().take(3000) {
+        *x = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][i % 3];
+    }
+    frames[10].1 =
+        Image::from_f32(f.header.clone(), f.width, f.height, Encoding::F32C2, &v).unwrap();
+    p.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+    let mut finite = true;
+    let mut n = 0;
+    for (i, fl) in &frames {
+        p.handle(Input::Image(i.clone()), Instant::now());
+        for o in p.handle(Input::Flow(fl.clone()), Instant::now()) {
+            finite &= o.depth_values().iter().all(|x| x.is_finite());
+            n += 1;
+        }
+    }
+    assert_eq!(p.diag.get(Reason::FlowNonFinite), 1);
+    assert_eq!(n, clean_forecasts(16), "the repaired frame is used");
+    assert!(finite, "non-finite flow must not reach the forecast");
+}
+
+#[test]
+fn frames_before_camera_info_are_dropped() {
+    let d = drive();
+    let mut p = pipeline();
+    let out = feed(&mut p, None, &d.frames[..5]);
+    assert_eq!(total(&out), 0);
+    assert_eq!(p.diag.get(Reason::CameraInfoMissing), 5);
+    // A calibration of another size is refused too.
+    let mut wrong = d.info.clone();
+    wrong.width *= 2;
+    p.handle(Input::CameraInfo(Box::new(wrong)), Instant::now());
+    feed(&mut p, None, &d.frames[5..6]);
+    assert_eq!(p.diag.get(Reason::CameraInfoMismatch), 1);
+    let out = feed(&mut p, Some(&d.info), &d.frames[6..20]);
+    assert_eq!(total(&out), clean_forecasts(14));
+}
+
+#[test]
+fn duplicate_late_and_backwards_stamps() {
+    let d = drive();
+    let mut p = pipeline();
+    let f = &d.frames;
+    let mut seq: Vec<(Image, Image)> = f[..15].to_vec();
+    seq.push(f[14].clone()); // duplicate
+    seq.push(f[16].clone());
+    seq.push(f[15].clone()); // late by one frame
+    seq.extend(f[17..25].iter().cloned());
+    // The bag loops: back to its start.
+    seq.extend(f[..12].iter().cloned());
+    let out = feed(&mut p, Some(&d.info), &seq);
+    assert_eq!(p.diag.get(Reason::DuplicateStamp), 1, "{:?}", p.diag.counts);
+    assert_eq!(p.diag.get(Reason::OutOfOrder), 1);
+    assert_eq!(p.diag.get(Reason::TimeJumpBack), 1);
+    assert_eq!(out[15], 0);
+    assert_eq!(out[17], 0);
+    // After the loop the window restarts: frames 0..8 of the second pass give nothing,
+    // then forecasts resume.
+    let second = &out[out.len() - 12..];
+    assert_eq!(second[..9], [0; 9]);
+    assert_eq!(second[9..], [2, 2, 2]);
+}
+
+#[test]
+fn gaps_longer_than_the_window_restart_it() {
+    let d = drive();
+    let mut p = pipeline();
+    let mut seq: Vec<(Image, Image)> = d.frames[..12].to_vec();
+    // 1.5 s of nothing (the window spans 0.9 s at 10 Hz).
+    seq.extend(d.frames[27..40].iter().cloned());
+    let out = feed(&mut p, Some(&d.info), &seq);
+    assert_eq!(p.diag.get(Reason::GapReset), 1);
+    let after = &out[12..];
+    assert_eq!(after[..9], [0; 9], "{out:?}");
+    assert!(after[9..].iter().all(|&n| n == 2));
+    // A short gap (one lost frame) keeps the window.
+    let mut p = pipeline();
+    let mut seq: Vec<(Image, Image)> = d.frames[..12].to_vec();
+    seq.extend(d.frames[13..16].iter().cloned());
+    let out = feed(&mut p, Some(&d.info), &seq);
+    assert_eq!(p.diag.get(Reason::GapReset), 0);
+    assert_eq!(out[12..], [2, 2, 2]);
+}
+
+#[test]
+fn unpaired_images_and_flows_are_counted() {
+    let d = drive();
+    let mut p = pipeline();
+    p.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+    let mut n = 0;
+    for (i, (img, fl)) in d.frames[..20].iter().enumerate() {
+        // Frame 11 loses its flow, frame 12 its image; a flow 3 ms late still pairs.
+        if i != 12 {
+            n += p.handle(Input::Image(img.clone()), Instant::now()).len();
+        }
+        if i != 11 {
+            let mut fl = fl.clone();
+            if i == 14 {
+                fl.header.stamp = Time::from_nanos(fl.header.stamp.as_nanos() + 3_000_000);
+            }
+            n += p.handle(Input::Flow(fl), Instant::now()).len();
+        }
+    }
+    assert_eq!(p.diag.get(Reason::Unpaired), 2, "{:?}", p.diag.counts);
+    assert_eq!(n, 2 * 9, "frames 9, 10 and 13..19 forecast");
+}
+
+#[test]
+fn malformed_cdr_in_a_bag_is_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.mcap");
+    let r = BagReader::open(repo().join("bags/sample")).unwrap();
+    let mut w = BagWriter::create(&bad).unwrap();
+    let mut ids = BTreeMap::new();
+    let mut images = 0;
+    for m in r.messages(MessageFilter::all()) {
+        let m = m.unwrap();
+        let id = *ids
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
+        let mut data = m.data.clone();
+        if m.channel.topic == "/camera/image_raw" {
+            images += 1;
+            match images {
+                30 => data.truncate(40),                        // cut inside the header
+                31 => data[12..16].copy_from_slice(&[0xff; 4]), // absurd frame_id length
+                32 => data = vec![0, 1, 0, 0],                  // nothing after the encapsulation
+                _ => {}
+            }
+        }
+        w.write_cdr(id, m.log_time, m.publish_time, &data).unwrap();
+    }
+    w.finish().unwrap();
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    p.weights = repo().join("models");
+    let s = replay(
+        &bad,
+        &p,
+        &ReplayOptions {
+            out: dir.path().join("out.mcap"),
+            rate: None,
+            outputs_only: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(
+        s.counters.get("malformed_cdr"),
+        Some(&3),
+        "{:?}",
+        s.counters
+    );
+    // The three flows whose images were lost never pair.
+    assert_eq!(s.counters.get("unpaired"), Some(&3), "{:?}", s.counters);
+    assert_eq!(s.frames, 67);
+    // Frames 29-31 lost, a 0.4 s gap inside the window: forecasts go on.
+    assert_eq!(s.forecasts[&5], 61 - 3);
+}
+
+#[test]
+fn falling_behind_skips_to_the_newest_window_with_bounded_memory() {
+    let d = drive();
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    p.weights = repo().join("models");
+    let mut pl = Pipeline::new(&p).unwrap();
+    pl.front.camera_info_in(d.info.clone(), &mut pl.diag);
+    let mut queue = FrameQueue::new(8);
+    let mut forecasts = Vec::new();
+    let mut batch = |pl: &mut Pipeline, q: &mut FrameQueue| {
+        let frames = q.take();
+        let diag = &mut pl.diag;
+        let done = process_batch(&mut pl.back, frames, &mut |r, s| diag.count(r, s));
+        done.outputs
+            .iter()
+            .map(|o| o.source_stamp_ns)
+            .collect::<Vec<_>>()
+    };
+    // The model keeps up for 12 frames (one batch per frame)...
+    for (i, f) in d.frames[..12].iter().enumerate() {
+        pl.front.image_in(f.0.clone(), Instant::now(), &mut pl.diag);
+        let fr = pl
+            .front
+            .flow_in(f.1.clone(), Instant::now(), &mut pl.diag)
+            .unwrap();
+        queue.push(fr, &mut pl.diag);
+        forecasts.extend(batch(&mut pl, &mut queue));
+        assert!(queue.is_empty(), "frame {i}");
+    }
+    // ...then stalls while 6 frames arrive: it encodes all 6, forecasts only the newest.
+    for f in &d.frames[12..18] {
+        pl.front.image_in(f.0.clone(), Instant::now(), &mut pl.diag);
+        let fr = pl
+            .front
+            .flow_in(f.1.clone(), Instant::now(), &mut pl.diag)
+            .unwrap();
+        queue.push(fr, &mut pl.diag);
+    }
+    let newest = batch(&mut pl, &mut queue);
+    assert_eq!(pl.diag.get(Reason::SkippedBehind), 5);
+    assert_eq!(newest, vec![d.frames[17].0.header.stamp.as_nanos(); 2]);
+    // The window stayed exact: the next frame's forecast equals an uninterrupted run's.
+    pl.front
+        .image_in(d.frames[18].0.clone(), Instant::now(), &mut pl.diag);
+    let fr = pl
+        .front
+        .flow_in(d.frames[18].1.clone(), Instant::now(), &mut pl.diag)
+        .unwrap();
+    let done = pl.back.process(&fr, true);
+    let mut reference = pipeline();
+    let out: Vec<_> = {
+        reference.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+        let mut last = Vec::new();
+        for (i, f) in d.frames[..19].iter().map(|f| f.clone()).enumerate() {
+            reference.handle(Input::Image(f.0), Instant::now());
+            let o = reference.handle(Input::Flow(f.1), Instant::now());
+            if i == 18 {
+                last = o;
+            }
+        }
+        last
+    };
+    assert_eq!(done.outputs.len(), 2);
+    for (a, b) in done.outputs.iter().zip(&out) {
+        let diff = a
+            .depth_values()
+            .iter()
+            .zip(b.depth_values())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-4, "k{}: {diff}", a.k);
+    }
+    // A flood beyond the queue's bound: the oldest are dropped (memory stays bounded), the
+    // window restarts at the first frame kept.
+    for (j, f) in d.frames[19..40].iter().enumerate() {
+        let f = restamp(f, f.0.header.stamp.as_nanos());
+        pl.front.image_in(f.0, Instant::now(), &mut pl.diag);
+        let fr = pl.front.flow_in(f.1, Instant::now(), &mut pl.diag).unwrap();
+        queue.push(fr, &mut pl.diag);
+        assert!(queue.len() <= 8, "{j}");
+    }
+    assert_eq!(pl.diag.get(Reason::QueueOverflow), 21 - 8);
+    let frames = queue.take();
+    assert!(frames[0].reset);
+    assert_eq!(frames.len(), 8);
+}
