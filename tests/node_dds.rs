@@ -1,1 +1,224 @@
+//! The live node over DDS against an independent ROS 2 peer (Cyclone DDS via its Python
+//! binding), with iceoryx2 consumers in other processes, inside a network namespace that
+//! holds only `lo`.
 
+mod common;
+
+use common::{cyclone_uri, python, repo, NetNs};
+use defnet::replay::compare::{compare, Tolerance};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+const NODE_LOG: &str = "info,rustdds=error,ros2_client=warn,iceoryx2=error";
+
+fn start_node(ns: &NetNs, args: &[&str], log: &std::path::Path) -> Child {
+    ns.command(env!("CARGO_BIN_EXE_defnet"))
+        .current_dir(repo())
+        .args(["node", "--params", "launch-configs/ci.yaml"])
+        .args(args)
+        .env("RUST_LOG", NODE_LOG)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .expect("start defnet node")
+}
+
+fn peer(ns: &NetNs, args: &[&str]) -> Command {
+    let mut c = ns.command(python());
+    c.current_dir(repo())
+        .arg("tests/interop/cyclone_peer.py")
+        .arg("serve")
+        .args(["--bag", "bags/sample"])
+        .args(args)
+        .env("CYCLONEDDS_URI", cyclone_uri());
+    c
+}
+
+/// Starts `defnet probe` over iceoryx2; its JSON lines arrive on the channel.
+fn start_probe(ns: &NetNs, extra: &[&str]) -> (Child, mpsc::Receiver<serde_json::Value>) {
+    let mut child = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .current_dir(repo())
+        .args(["probe", "--source", "ipc", "--k", "5", "--json"])
+        .args(["--params", "launch-configs/ci.yaml"])
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start probe");
+    let out = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str(&line) {
+                if tx.send(v).is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    (child, rx)
+}
+
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig}");
+}
+
+fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let t = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t.elapsed() > limit {
+            let _ = child.kill();
+            panic!("process did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigkill() {
+    let ns = NetNs::new("dds");
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("recorded.mcap");
+    let log = dir.path().join("node.log");
+    let mut node = start_node(&ns, &["--record", rec.to_str().unwrap()], &log);
+
+    // A consumer that will be killed mid-stream.
+    let (mut probe_a, lines_a) = start_probe(&ns, &[]);
+    // The Cyclone peer: 3 malformed images first, then the bundled drive at 5 Hz.
+    let peer_out = {
+        let mut c = peer(
+            &ns,
+            &[
+                "--rate",
+                "5",
+                "--wait",
+                "30",
+                "--linger",
+                "4",
+                "--bad-cdr",
+                "3",
+            ],
+        );
+        std::thread::spawn(move || c.output().expect("run cyclone peer"))
+    };
+    let a: Vec<serde_json::Value> = (0..5)
+        .map(|_| {
+            lines_a
+                .recv_timeout(Duration::from_secs(60))
+                .expect("probe A got forecasts")
+        })
+        .collect();
+    signal(&probe_a, "-KILL");
+    let _ = probe_a.wait();
+    // A new consumer after the SIGKILL: iceoryx2 must clean up and deliver again.
+    let (mut probe_b, lines_b) = start_probe(&ns, &["--count", "5", "--timeout", "30"]);
+    let b: Vec<serde_json::Value> = (0..5)
+        .map(|_| {
+            lines_b
+                .recv_timeout(Duration::from_secs(30))
+                .expect("probe B got forecasts")
+        })
+        .collect();
+    assert!(wait_exit(&mut probe_b, Duration::from_secs(10)).success());
+
+    let out = peer_out.join().unwrap();
+    assert!(
+        out.status.success(),
+        "peer failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("peer report");
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+
+    // The peer's writers matched the node's readers, and it sent the whole drive.
+    for t in ["image", "flow", "camera_info"] {
+        assert!(
+            report["matched"][t].as_u64() >= Some(1),
+            "{}",
+            report["matched"]
+        );
+        assert_eq!(report["sent"][t], 70);
+    }
+    // It received every forecast of both horizons, stamped at the target time.
+    let r = &report["received"];
+    let sources: Vec<i64> = report["image_stamps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_i64().unwrap())
+        .collect();
+    for (topic, k) in [("/defnet/forecast/k5", 5i64), ("/defnet/forecast/k10", 10)] {
+        let f = r[topic].as_array().unwrap();
+        assert_eq!(f.len(), 61, "{topic}\n{node_log}");
+        for (i, m) in f.iter().enumerate() {
+            let src = m["source_ns"].as_i64().unwrap();
+            assert_eq!(src, sources[9 + i], "{topic} #{i}");
+            assert_eq!(m["stamp_ns"].as_i64().unwrap(), src + k * 100_000_000);
+            assert_eq!(m["k"].as_i64().unwrap(), k);
+            assert_eq!(m["encoding"], "32FC1");
+            assert_eq!(m["frame_id"], "camera_optical_frame");
+            assert_eq!(m["scale_mode"], 1);
+            assert!(m["model_id"]
+                .as_str()
+                .unwrap()
+                .starts_with("defnet-tiny-128x64-"));
+            let (lo, hi) = (m["min"].as_f64().unwrap(), m["max"].as_f64().unwrap());
+            assert!(lo >= 0.09 && hi <= 100.1 && lo < hi, "{m}");
+        }
+    }
+    assert_eq!(r["/defnet/depth/k5"].as_array().unwrap().len(), 61);
+    // Diagnostics reached it too, and counted the malformed samples.
+    let diags = r["/diagnostics"].as_array().unwrap();
+    let last = &diags.last().expect("diagnostics received")["values"];
+    assert_eq!(last["frames_in"], "70", "{last}");
+    assert_eq!(last["forecasts_out"], "122", "{last}");
+    assert_eq!(last["malformed_cdr"], "3", "{last}\n{node_log}");
+    assert!(diags
+        .iter()
+        .any(|d| d["level"] == 1 && d["message"].as_str().unwrap().contains("malformed_cdr")));
+
+    // The iceoryx2 consumers saw consecutive forecasts with obstacle distances.
+    for lines in [&a, &b] {
+        let seq: Vec<u64> = lines
+            .iter()
+            .map(|l| l["sequence"].as_u64().unwrap())
+            .collect();
+        assert!(seq.windows(2).all(|w| w[1] == w[0] + 1), "{seq:?}");
+        assert!(lines.iter().all(|l| l["k"] == 5));
+        assert!(
+            lines.iter().any(|l| l["nearest_m"].is_number()),
+            "{lines:?}"
+        );
+    }
+    assert!(b[0]["sequence"].as_u64() > a[4]["sequence"].as_u64());
+
+    // SIGINT finalised the recording, and the live forecasts equal the golden replay's.
+    let c = compare(
+        &rec,
+        &repo().join("bags/golden/sample_forecasts.mcap"),
+        &["/defnet/depth", "/defnet/forecast"],
+        Tolerance::default(),
+    )
+    .unwrap();
+    assert!(c.ok(), "{}", c.text());
+    let info = defnet::bag::BagInfo::read(&rec).unwrap().to_string();
+    assert!(
+        info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
+        "{info}"
+    );
+}

@@ -42,3 +42,81 @@ pub fn rosbag_tool(args: &[&str]) -> serde_json::Value {
 pub fn defnet() -> Command {
     Command::new(env!("CARGO_BIN_EXE_defnet"))
 }
+
+/// A network namespace holding only `lo` (up, multicast on), so DDS traffic cannot leave
+/// loopback whatever the peers do. Deleted on drop. Needs root, as in CI.
+pub struct NetNs {
+    pub name: String,
+}
+
+impl NetNs {
+    pub fn new(tag: &str) -> Self {
+        let name = format!("defnet-{tag}-{}", std::process::id());
+        let ip = |args: &[&str]| {
+            let o = Command::new("ip")
+                .args(args)
+                .output()
+                .expect("run ip (iproute2)");
+            assert!(
+                o.status.success(),
+                "ip {args:?}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        let _ = Command::new("ip").args(["netns", "del", &name]).output();
+        ip(&["netns", "add", &name]);
+        let ns = NetNs { name };
+        ip(&["netns", "exec", &ns.name, "ip", "link", "set", "lo", "up"]);
+        ip(&[
+            "netns",
+            "exec",
+            &ns.name,
+            "ip",
+            "link",
+            "set",
+            "lo",
+            "multicast",
+            "on",
+        ]);
+        ip(&[
+            "netns",
+            "exec",
+            &ns.name,
+            "ip",
+            "route",
+            "add",
+            "224.0.0.0/4",
+            "dev",
+            "lo",
+        ]);
+        // Nothing but loopback may exist in it.
+        let o = Command::new("ip")
+            .args(["netns", "exec", &ns.name, "ip", "-o", "link"])
+            .output()
+            .unwrap();
+        let links = String::from_utf8_lossy(&o.stdout).to_string();
+        assert_eq!(links.lines().count(), 1, "{links}");
+        assert!(links.contains(": lo:"), "{links}");
+        ns
+    }
+
+    /// A command that runs `program` inside the namespace.
+    pub fn command(&self, program: impl AsRef<std::ffi::OsStr>) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.name]).arg(program);
+        c
+    }
+}
+
+impl Drop for NetNs {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .output();
+    }
+}
+
+/// Cyclone DDS configuration confined to `lo`, for the Python peer.
+pub fn cyclone_uri() -> String {
+    "<CycloneDDS><Domain><General><Interfaces><NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces><AllowMulticast>true</AllowMulticast></General></Domain></CycloneDDS>".into()
+}

@@ -4,13 +4,15 @@
 Test tooling only (the product is Rust). Used by tests/node_dds.rs inside a network namespace
 that holds only `lo`:
 
-  serve --bag PATH --rate HZ --wait S --linger S [--bad-cdr N]
+  serve --bag PATH --rate HZ --wait S --linger S [--bad-cdr N] [--duration S]
       Publishes the bag's /camera/camera_info, /camera/image_raw and /camera/flow over DDS
       at HZ frames per second (after waiting up to S seconds for defnet's subscriptions), and
       meanwhile receives /defnet/forecast/k5, /defnet/forecast/k10, /defnet/depth/k5 and
       /diagnostics, then lingers S seconds for the last outputs. With --bad-cdr N it first
       sends N samples on /camera/image_raw whose bytes do not decode as sensor_msgs/Image.
-      Prints a JSON report: what it sent and, per output topic, what it received.
+      With --duration it loops the bag for S seconds, shifting every stamp of loop i by i
+      times the bag's length so time keeps going forward (a soak). Prints a JSON report:
+      what it sent and, per output topic, what it received.
 
 Types are declared here from the ROS 2 .msg definitions with the DDS names rmw uses
 (`pkg::msg::dds_::Type_`), on unkeyed topics `rt/<name>`, XCDR1 data representation.
@@ -130,8 +132,9 @@ def qos(reliable=False, depth=5):
     )
 
 
-def header(h):
-    return Header(stamp=Time(sec=int(h.stamp.sec), nanosec=int(h.stamp.nanosec)), frame_id=h.frame_id)
+def header(h, shift_ns=0):
+    ns = int(h.stamp.sec) * 10**9 + int(h.stamp.nanosec) + shift_ns
+    return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=h.frame_id)
 
 
 def read_bag(path):
@@ -149,17 +152,17 @@ def read_bag(path):
     return out
 
 
-def to_dds(topic, m):
+def to_dds(topic, m, shift_ns=0):
     if topic == "/camera/camera_info":
         r = m.roi
         return CameraInfo(
-            header=header(m.header), height=int(m.height), width=int(m.width),
+            header=header(m.header, shift_ns), height=int(m.height), width=int(m.width),
             distortion_model=m.distortion_model, d=[float(x) for x in m.d],
             k=[float(x) for x in m.k], r=[float(x) for x in m.r], p=[float(x) for x in m.p],
             binning_x=int(m.binning_x), binning_y=int(m.binning_y),
             roi=RegionOfInterest(int(r.x_offset), int(r.y_offset), int(r.height), int(r.width),
                                  bool(r.do_rectify)))
-    return Image(header=header(m.header), height=int(m.height), width=int(m.width),
+    return Image(header=header(m.header, shift_ns), height=int(m.height), width=int(m.width),
                  encoding=m.encoding, is_bigendian=int(m.is_bigendian), step=int(m.step),
                  data=m.data.tobytes())
 
@@ -219,22 +222,33 @@ def serve(args):
             w_bad.write(NotAnImage(height=7))
             time.sleep(0.05)
     msgs = read_bag(args.bag)
+    image_ns = [int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
+                for t, _, m in msgs if t == "/camera/image_raw"]
+    # A loop is the bag's length plus one frame period, so stamps stay evenly spaced.
+    loop_ns = image_ns[-1] - image_ns[0] + (image_ns[1] - image_ns[0])
     sent = {"image": 0, "flow": 0, "camera_info": 0}
     frame_period = 1.0 / args.rate
-    next_t = time.time()
+    start = time.time()
+    next_t = start
     stamps = []
-    for topic, _t, m in msgs:
-        if topic == "/camera/image_raw":
-            # Pace by frames: one image (with its flow and info) per period.
-            now = time.time()
-            if next_t > now:
-                time.sleep(next_t - now)
-            next_t += frame_period
-            stamps.append(int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec))
-        d = to_dds(topic, m)
-        {"/camera/image_raw": w_img, "/camera/flow": w_flow, "/camera/camera_info": w_info}[topic].write(d)
-        sent[topic.rsplit("/", 1)[1].replace("image_raw", "image")] += 1
-        poll()
+    loop = 0
+    while True:
+        shift = loop * loop_ns
+        for topic, _t, m in msgs:
+            if topic == "/camera/image_raw":
+                # Pace by frames: one image (with its flow and info) per period.
+                now = time.time()
+                if next_t > now:
+                    time.sleep(next_t - now)
+                next_t += frame_period
+                stamps.append(int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec) + shift)
+            d = to_dds(topic, m, shift)
+            {"/camera/image_raw": w_img, "/camera/flow": w_flow, "/camera/camera_info": w_info}[topic].write(d)
+            sent[topic.rsplit("/", 1)[1].replace("image_raw", "image")] += 1
+            poll()
+        loop += 1
+        if args.duration is None or time.time() - start >= args.duration:
+            break
     end = time.time() + args.linger
     while time.time() < end:
         poll()
@@ -253,6 +267,7 @@ def main():
     s.add_argument("--wait", type=float, default=20.0)
     s.add_argument("--linger", type=float, default=5.0)
     s.add_argument("--bad-cdr", type=int, default=0)
+    s.add_argument("--duration", type=float, default=None)
     args = ap.parse_args()
     serve(args)
 
