@@ -11,6 +11,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+/// The tests share iceoryx2 service names and the CPU: one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 const NODE_LOG: &str = "info,rustdds=error,ros2_client=warn,iceoryx2=error";
 
 fn start_node(ns: &NetNs, args: &[&str], log: &std::path::Path) -> Child {
@@ -88,6 +91,7 @@ fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
 
 #[test]
 fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigkill() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let ns = NetNs::new("dds");
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("recorded.mcap");
@@ -221,4 +225,106 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
         "{info}"
     );
+}
+
+fn rss_kib(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+#[test]
+fn soak_two_minutes_at_10_hz() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("soak");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("node.log");
+    let mut node = start_node(&ns, &[], &log);
+    let pid = node.id();
+    let peer_out = {
+        let mut c = peer(
+            &ns,
+            &[
+                "--rate",
+                "10",
+                "--duration",
+                "120",
+                "--wait",
+                "30",
+                "--linger",
+                "3",
+            ],
+        );
+        std::thread::spawn(move || c.output().expect("run cyclone peer"))
+    };
+    let start = Instant::now();
+    let mut rss = Vec::new();
+    while !peer_out.is_finished() {
+        if let Some(r) = rss_kib(pid) {
+            rss.push((start.elapsed().as_secs_f64(), r));
+        }
+        std::thread::sleep(Duration::from_secs(2));
+    }
+    let out = peer_out.join().unwrap();
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "{node_log}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let sent = report["sent"]["image"].as_u64().unwrap();
+    assert!(sent >= 1190, "a 2-minute drive at 10 Hz: {sent}");
+
+    // Memory is flat: after the first 30 s (warm-up, DDS and allocator pools) RSS grows by
+    // less than 16 MiB over the remaining 90 s.
+    let warm: Vec<u64> = rss
+        .iter()
+        .filter(|(t, _)| *t >= 30.0)
+        .map(|(_, r)| *r)
+        .collect();
+    assert!(warm.len() > 20, "{rss:?}");
+    let (first, peak) = (warm[0], *warm.iter().max().unwrap());
+    eprintln!(
+        "soak: {sent} frames, RSS at 30 s {:.1} MiB, peak after {:.1} MiB",
+        first as f64 / 1024.0,
+        peak as f64 / 1024.0
+    );
+    assert!(peak < first + 16 * 1024, "RSS grew: {rss:?}");
+
+    // No forecast lost beyond the policy: every frame after the first window is forecast or
+    // counted as skipped (the model fell behind), nothing else is dropped, and DDS delivered
+    // what the node published.
+    let diags = report["received"]["/diagnostics"].as_array().unwrap();
+    let v = &diags.last().unwrap()["values"];
+    let num = |k: &str| v[k].as_str().unwrap().parse::<u64>().unwrap();
+    assert_eq!(num("frames_in"), sent, "{v}");
+    let skipped = num("skipped_behind");
+    assert_eq!(num("forecasts_out"), 2 * (sent - 9 - skipped), "{v}");
+    for k in [
+        "queue_overflow",
+        "malformed_cdr",
+        "unpaired",
+        "gap_reset",
+        "time_jump_back",
+    ] {
+        assert_eq!(num(k), 0, "{k}: {v}");
+    }
+    let got = report["received"]["/defnet/forecast/k5"]
+        .as_array()
+        .unwrap()
+        .len() as u64;
+    let published = num("forecasts_out") / 2;
+    assert!(
+        got * 100 >= published * 99,
+        "DDS delivered {got} of {published}"
+    );
+    eprintln!("soak: {skipped} frames skipped by the behind-policy, {got}/{published} k5 forecasts received");
 }
