@@ -318,7 +318,7 @@ fn falling_behind_skips_to_the_newest_window_with_bounded_memory() {
     pl.front.camera_info_in(d.info.clone(), &mut pl.diag);
     let mut queue = FrameQueue::new(8);
     let mut forecasts = Vec::new();
-    let mut batch = |pl: &mut Pipeline, q: &mut FrameQueue| {
+    let batch = |pl: &mut Pipeline, q: &mut FrameQueue| {
         let frames = q.take();
         let diag = &mut pl.diag;
         let done = process_batch(&mut pl.back, frames, &mut |r, s| diag.count(r, s));
@@ -362,7 +362,7 @@ fn falling_behind_skips_to_the_newest_window_with_bounded_memory() {
     let out: Vec<_> = {
         reference.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
         let mut last = Vec::new();
-        for (i, f) in d.frames[..19].iter().map(|f| f.clone()).enumerate() {
+        for (i, f) in d.frames[..19].iter().cloned().enumerate() {
             reference.handle(Input::Image(f.0), Instant::now());
             let o = reference.handle(Input::Flow(f.1), Instant::now());
             if i == 18 {

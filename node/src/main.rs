@@ -56,6 +56,26 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The running node over DDS at fixed input rates: output rate, missed forecasts,
+    /// latency, jitter and CPU, DDS and iceoryx2 outputs side by side.
+    Node {
+        #[arg(long, default_value = "bags/sample")]
+        bag: PathBuf,
+        #[arg(long, default_value = "launch-configs/ci.yaml")]
+        params: PathBuf,
+        /// Input rates, Hz (0: flat out).
+        #[arg(long, value_delimiter = ',', default_value = "5,10,20,0")]
+        rates: Vec<f64>,
+        /// Frames per rate.
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        /// Horizon to time.
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Forward time per new frame: streaming cache vs full-window recompute.
     Model {
         /// Input sizes, HxW.
@@ -567,7 +587,11 @@ fn synth(args: SynthArgs) -> Result<()> {
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                // RustDDS warns per large datagram and near saturation (FACTS.md).
+                "info,rustdds::network::udp_sender=error,rustdds::structure::sequence_number=error,ros2_client=warn"
+                    .into()
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -605,6 +629,29 @@ fn main() -> Result<()> {
                 .map(|l| l.loss)
                 .collect();
             defnet::viz::loss_curve(&losses, 50, &out)?;
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Node {
+                    bag,
+                    params,
+                    rates,
+                    frames,
+                    k,
+                    json,
+                },
+        } => {
+            let rows = defnet::bench::node::bench_node(&defnet::bench::node::NodeBenchOptions {
+                bag,
+                params,
+                rates,
+                frames,
+                k,
+            })?;
+            println!("{}", defnet::bench::node::markdown(&rows));
+            if let Some(j) = json {
+                std::fs::write(&j, serde_json::to_string_pretty(&rows)?)?;
+            }
         }
         Command::Bench {
             command:

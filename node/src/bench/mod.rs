@@ -1,0 +1,7 @@
+//! Benchmarks: `defnet bench model` (forward time per frame) and `defnet bench node` (the
+//! running node over DDS at fixed input rates, DDS and iceoryx2 outputs side by side).
+
+pub mod model;
+pub mod node;
+
+pub use model::{bench_model, ModelBench};
