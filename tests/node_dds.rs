@@ -41,10 +41,18 @@ fn peer(ns: &NetNs, args: &[&str]) -> Command {
 
 /// Starts `defnet probe` over iceoryx2; its JSON lines arrive on the channel.
 fn start_probe(ns: &NetNs, extra: &[&str]) -> (Child, mpsc::Receiver<serde_json::Value>) {
+    start_probe_on(ns, "ipc", extra)
+}
+
+fn start_probe_on(
+    ns: &NetNs,
+    source: &str,
+    extra: &[&str],
+) -> (Child, mpsc::Receiver<serde_json::Value>) {
     let mut child = ns
         .command(env!("CARGO_BIN_EXE_defnet"))
         .current_dir(repo())
-        .args(["probe", "--source", "ipc", "--k", "5", "--json"])
+        .args(["probe", "--source", source, "--k", "5", "--json"])
         .args(["--params", "launch-configs/ci.yaml"])
         .args(extra)
         .env("RUST_LOG", "warn")
@@ -98,8 +106,10 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let log = dir.path().join("node.log");
     let mut node = start_node(&ns, &["--record", rec.to_str().unwrap()], &log);
 
-    // A consumer that will be killed mid-stream.
+    // A consumer that will be killed mid-stream, and one on DDS.
     let (mut probe_a, lines_a) = start_probe(&ns, &[]);
+    let (mut probe_dds, lines_dds) =
+        start_probe_on(&ns, "dds", &["--count", "3", "--timeout", "60"]);
     // The Cyclone peer: 3 malformed images first, then the bundled drive at 5 Hz.
     let peer_out = {
         let mut c = peer(
@@ -136,6 +146,20 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         })
         .collect();
     assert!(wait_exit(&mut probe_b, Duration::from_secs(10)).success());
+    let d: Vec<serde_json::Value> = (0..3)
+        .map(|_| {
+            lines_dds
+                .recv_timeout(Duration::from_secs(60))
+                .expect("DDS probe got forecasts")
+        })
+        .collect();
+    assert!(wait_exit(&mut probe_dds, Duration::from_secs(10)).success());
+    assert!(
+        d.iter()
+            .all(|l| l["k"] == 5 && l["target_stamp_ns"].is_i64()),
+        "{d:?}"
+    );
+    assert!(d.iter().any(|l| l["nearest_m"].is_number()), "{d:?}");
 
     let out = peer_out.join().unwrap();
     assert!(
@@ -270,7 +294,7 @@ fn soak_two_minutes_at_10_hz() {
         std::thread::sleep(Duration::from_secs(2));
     }
     let out = peer_out.join().unwrap();
-    signal(&node, "-INT");
+    signal(&node, "-TERM");
     let status = wait_exit(&mut node, Duration::from_secs(20));
     let node_log = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "{node_log}");

@@ -160,6 +160,28 @@ fn replay_is_bit_identical_run_to_run() {
 }
 
 #[test]
+fn replay_at_the_recorded_rate_is_paced_and_gives_the_same_forecasts() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("paced.mcap");
+    let t = std::time::Instant::now();
+    // The bundled drive lasts 6.9 s; at 4x it cannot take less than 1.7 s.
+    replay(
+        &repo().join("bags/sample"),
+        &ci_params(),
+        &ReplayOptions {
+            out: out.clone(),
+            rate: Some(4.0),
+            outputs_only: true,
+        },
+    )
+    .unwrap();
+    assert!(t.elapsed().as_secs_f64() >= 6.9 / 4.0, "{:?}", t.elapsed());
+    let golden = repo().join("bags/golden/sample_forecasts.mcap");
+    let c = compare(&out, &golden, &PREFIXES, Tolerance::default()).unwrap();
+    assert!(c.ok(), "{}", c.text());
+}
+
+#[test]
 fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("wide");

@@ -78,6 +78,9 @@ enum BenchCommand {
     },
     /// Forward time per new frame: streaming cache vs full-window recompute.
     Model {
+        /// Presets to measure (each at every size).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "tiny")]
+        presets: Vec<defnet::model::config::Preset>,
         /// Input sizes, HxW.
         #[arg(long, value_delimiter = ',', default_value = "64x128,128x256,256x512")]
         sizes: Vec<String>,
@@ -94,6 +97,7 @@ enum BenchCommand {
 }
 
 fn bench_model(
+    presets: &[defnet::model::config::Preset],
     sizes: &[String],
     horizons: &[usize],
     iters: usize,
@@ -107,10 +111,13 @@ fn bench_model(
     if tch::Cuda::is_available() {
         devices.push(tch::Device::Cuda(0));
     }
-    println!("| device | precision | threads | input | horizons | streaming ms/frame | recompute ms/frame | speedup |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| preset | device | precision | threads | input | horizons | streaming ms/frame | recompute ms/frame | speedup |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for device in devices {
-        for size in sizes {
+        for (&preset, size) in presets
+            .iter()
+            .flat_map(|p| sizes.iter().map(move |s| (p, s)))
+        {
             let (h, w) = size.split_once('x').context("sizes are HxW")?;
             let (h, w): (i64, i64) = (h.parse()?, w.parse()?);
             let p = if device.is_cuda() || precision != defnet::model::forecaster::Precision::F16 {
@@ -118,9 +125,10 @@ fn bench_model(
             } else {
                 defnet::model::forecaster::Precision::F32
             };
-            let b = defnet::bench::bench_model(h, w, horizons, device, p, iters)?;
+            let b = defnet::bench::bench_model(preset, h, w, horizons, device, p, iters)?;
             println!(
-                "| {} | {} | {} | {}x{} | {:?} | {:.1} | {:.1} | {:.2}x |",
+                "| {} | {} | {} | {} | {}x{} | {:?} | {:.1} | {:.1} | {:.2}x |",
+                b.preset,
                 b.device,
                 b.precision,
                 b.threads,
@@ -308,6 +316,9 @@ struct EvalArgs {
     /// Write PNG strips (frame t | ground truth t+k | forecast | Copy-Last | error) here.
     #[arg(long)]
     viz: Option<PathBuf>,
+    /// Camera height, metres: the metric scale of learned-pose models.
+    #[arg(long, default_value_t = defnet::model::eval::SYNTH_CAMERA_HEIGHT)]
+    camera_height: f64,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -324,8 +335,13 @@ fn eval(args: EvalArgs) -> Result<()> {
         })
         .collect();
     forecasters.sort();
-    let (table, images) =
-        defnet::model::eval::evaluate(&args.data, &oracle, &forecasters, args.viz.as_deref())?;
+    let (table, images) = defnet::model::eval::evaluate(
+        &args.data,
+        &oracle,
+        &forecasters,
+        args.viz.as_deref(),
+        args.camera_height,
+    )?;
     println!("{} test forecasts from {}", images, args.data.display());
     print!("{}", defnet::model::eval::markdown(&table));
     if let Some(path) = args.json {
@@ -385,6 +401,16 @@ struct TrainArgs {
     /// Flow input noise, pixels.
     #[arg(long, default_value_t = 0.5)]
     flow_noise: f64,
+    /// Forecast stage: weight of the distillation term, L1 between the forecast's disparity
+    /// logit and the frozen Oracle's on the real frame t+k (0 turns it off).
+    #[arg(long, default_value_t = defnet::model::train::DEFAULT_DISTILL)]
+    distill: f64,
+    /// Oracle stage: ego-motion from the bags' /tf (metric depth) or the learned pose net.
+    #[arg(long, value_enum, default_value = "odometry")]
+    pose_source: defnet::model::train::PoseSource,
+    /// Oracle stage with learned poses: leave out the PCAB (the paper's ablation).
+    #[arg(long)]
+    no_pcab: bool,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -405,6 +431,10 @@ fn train(args: TrainArgs) -> Result<()> {
         o.use_flow = !args.no_flow;
         o.automask = !args.no_automask;
         o.flow_noise = args.flow_noise;
+        o.distill = args.distill;
+        o.preset = args.preset;
+        o.pose_source = args.pose_source;
+        o.pcab = !args.no_pcab;
         o.resume = args.resume;
         if args.paper_weights {
             o.weights = LossWeights::paper();
@@ -656,13 +686,14 @@ fn main() -> Result<()> {
         Command::Bench {
             command:
                 BenchCommand::Model {
+                    presets,
                     sizes,
                     horizons,
                     iters,
                     threads,
                     precision,
                 },
-        } => bench_model(&sizes, &horizons, iters, threads, precision)?,
+        } => bench_model(&presets, &sizes, &horizons, iters, threads, precision)?,
     }
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! `defnet bench model`: forward time per new frame, streaming feature cache against full
 //! window recompute, side by side in one run.
 
-use crate::model::config::ModelConfig;
+use crate::model::config::{ModelConfig, Preset};
 use crate::model::forecaster::{Forecaster, Precision};
 use anyhow::Result;
 use std::time::Instant;
@@ -10,6 +10,7 @@ use tch::{Device, Kind, Tensor};
 /// One measured configuration.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ModelBench {
+    pub preset: String,
     pub device: String,
     pub precision: String,
     pub threads: i32,
@@ -36,6 +37,7 @@ fn sync(device: Device) {
 
 /// Measures `iters` new frames after `warmup` at the given size.
 pub fn bench_model(
+    preset: Preset,
     height: i64,
     width: i64,
     horizons: &[usize],
@@ -47,7 +49,7 @@ pub fn bench_model(
     let config = ModelConfig {
         height,
         width,
-        ..ModelConfig::tiny(0)
+        ..ModelConfig::of(preset, 0)
     };
     let mut f = Forecaster::untrained(&config, horizons, device, precision)?;
     let frames: Vec<(Tensor, Tensor)> = (0..config.span() + iters + 2)
@@ -87,6 +89,7 @@ pub fn bench_model(
     sync(device);
     let recompute_ms = t0.elapsed().as_secs_f64() * 1e3 / iters as f64;
     Ok(ModelBench {
+        preset: format!("{preset:?}").to_lowercase(),
         device: format!("{device:?}"),
         precision: format!("{precision:?}"),
         threads: tch::get_num_threads(),

@@ -8,6 +8,8 @@ use serde::{Deserialize, Serialize};
 pub enum Preset {
     /// Narrow encoders for 2 CPU cores, 64x128 input.
     Tiny,
+    /// The paper's: ResNeXt-50 (32x4d) RGB encoder, 512x1024 input (needs a GPU to train).
+    Paper,
 }
 
 /// Everything that fixes the networks' shapes.
@@ -53,6 +55,35 @@ impl ModelConfig {
             min_depth: 0.1,
             max_depth: 100.0,
             correlation_radius: 1,
+        }
+    }
+
+    /// The paper preset: ResNeXt-50 (32x4d) at 512x1024, five pyramid levels. Widths past
+    /// the encoder are our choice (the paper's appendix is missing): a LiteFlowNet-like flow
+    /// pyramid and monodepth2's decoder widths.
+    pub fn paper(horizon: usize) -> Self {
+        ModelConfig {
+            preset: Preset::Paper,
+            height: 512,
+            width: 1024,
+            rgb_channels: super::resnext::CHANNELS.to_vec(),
+            flow_channels: vec![16, 32, 64, 96, 128],
+            hidden_channels: vec![32, 64, 96, 128, 128],
+            decoder_channels: vec![16, 32, 64, 128, 256],
+            window: 4,
+            stride: 3,
+            horizon,
+            min_depth: 0.1,
+            max_depth: 100.0,
+            correlation_radius: 3,
+        }
+    }
+
+    /// The preset's config for `horizon`.
+    pub fn of(preset: Preset, horizon: usize) -> Self {
+        match preset {
+            Preset::Tiny => Self::tiny(horizon),
+            Preset::Paper => Self::paper(horizon),
         }
     }
 

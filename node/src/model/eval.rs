@@ -5,7 +5,9 @@
 use super::config::ModelConfig;
 use super::data::{dataset_bags, load_sequence, window, DepthLabels, Sequence};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
-use super::train::{load_checkpoint, load_oracle};
+use super::preprocess::rescale_intrinsics;
+use super::scale::camera_height_scale;
+use super::train::{load_checkpoint, load_oracle, PoseSource};
 use anyhow::{Context, Result};
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -121,6 +123,32 @@ pub fn median_scaled(gt: &[f32], pred: &[f32]) -> Vec<f32> {
     pred.iter().map(|p| p * ratio).collect()
 }
 
+/// Camera height of the synthetic drives (`defnet synth --camera-height`), metres.
+pub const SYNTH_CAMERA_HEIGHT: f64 = 1.65;
+
+/// `pred` (at the ground truth's size) scaled so its fitted ground plane lies
+/// `camera_height` below the camera; unchanged when no ground plane is found.
+fn camera_height_scaled(seq: &Sequence, pred: &[f32], camera_height: f64) -> Vec<f32> {
+    let k = Vec::<f32>::try_from(&seq.k.contiguous().view([-1])).unwrap_or_default();
+    if k.len() != 9 {
+        return pred.to_vec();
+    }
+    let (mw, mh) = (
+        seq.frames[0].image.size()[2] as u32,
+        seq.frames[0].image.size()[1] as u32,
+    );
+    let intr = rescale_intrinsics(
+        [k[0] as f64, k[4] as f64, k[2] as f64, k[5] as f64],
+        (mw, mh),
+        seq.source_size,
+    );
+    let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+    match camera_height_scale(pred, w, h, intr, camera_height) {
+        Some(f) => pred.iter().map(|p| p * f as f32).collect(),
+        None => pred.to_vec(),
+    }
+}
+
 /// Upsamples a model-resolution depth (1 x 1 x h x w) to the ground truth's size.
 pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
     let d = depth
@@ -219,8 +247,11 @@ pub fn evaluate(
     oracle_path: &Path,
     forecasters: &[PathBuf],
     viz: Option<&Path>,
+    camera_height: f64,
 ) -> Result<(Table, usize)> {
     let (_ovs, oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
+    // Learned-pose models give depth up to scale: their metric rows use the camera height.
+    let learned = load_checkpoint(oracle_path)?.options.pose_source == PoseSource::Learned;
     let nets: Vec<LoadedForecaster> = forecasters
         .iter()
         .map(|p| load_forecaster(p).map(|x| x.0))
@@ -309,7 +340,12 @@ pub fn evaluate(
                                 .or_default()
                                 .add(m);
                         }
-                        if let Some(m) = Metrics::of(gt, pred) {
+                        let metric = if learned {
+                            camera_height_scaled(&seq, pred, camera_height)
+                        } else {
+                            pred.clone()
+                        };
+                        if let Some(m) = Metrics::of(gt, &metric) {
                             means
                                 .entry(("metric".into(), hk.clone(), method.clone()))
                                 .or_default()

@@ -9,6 +9,8 @@ pub mod forecaster;
 pub mod geometry;
 pub mod losses;
 pub mod nets;
+pub mod pose;
 pub mod preprocess;
+pub mod resnext;
 pub mod scale;
 pub mod train;

@@ -2,7 +2,8 @@
 //!
 //! Pyramid levels are indexed 0..L from fine to coarse; level l is at 1/2^(l+1) of the input.
 
-use super::config::ModelConfig;
+use super::config::{ModelConfig, Preset};
+use super::resnext::{self, ResNeXt50};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -128,17 +129,53 @@ pub fn logit_to_depth(logit: &Tensor, min_depth: f64, max_depth: f64) -> Tensor 
     (logit.sigmoid() * (max_disp - min_disp) + min_disp).reciprocal()
 }
 
+/// The RGB encoder of a preset.
+#[derive(Debug)]
+pub enum RgbEncoder {
+    /// Tiny: a strided conv pyramid.
+    Pyramid(PyramidEncoder),
+    /// Paper: ResNeXt-50 (32x4d).
+    ResNeXt(Box<ResNeXt50>),
+}
+
+impl RgbEncoder {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> Self {
+        match cfg.preset {
+            Preset::Tiny => RgbEncoder::Pyramid(PyramidEncoder::new(p, 3, &cfg.rgb_channels)),
+            Preset::Paper => {
+                assert_eq!(cfg.rgb_channels, resnext::CHANNELS, "paper preset channels");
+                RgbEncoder::ResNeXt(Box::new(ResNeXt50::new(p, 3)))
+            }
+        }
+    }
+
+    /// Features of every level of one frame: B x C_l x H/2^(l+1) x W/2^(l+1).
+    pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
+        match self {
+            RgbEncoder::Pyramid(e) => e.forward(x),
+            RgbEncoder::ResNeXt(e) => e.forward(x),
+        }
+    }
+
+    /// Batch norm in training mode (ResNeXt only; the pyramid has none).
+    pub fn set_train(&self, train: bool) {
+        if let RgbEncoder::ResNeXt(e) = self {
+            e.set_train(train);
+        }
+    }
+}
+
 /// The after-the-fact depth network: RGB encoder + depth decoder on one frame.
 #[derive(Debug)]
 pub struct Oracle {
-    pub encoder: PyramidEncoder,
+    pub encoder: RgbEncoder,
     pub decoder: DepthDecoder,
 }
 
 impl Oracle {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Self {
         Oracle {
-            encoder: PyramidEncoder::new(p / "rgb_encoder", 3, &cfg.rgb_channels),
+            encoder: RgbEncoder::new(p / "rgb_encoder", cfg),
             decoder: DepthDecoder::new(
                 p / "depth_decoder",
                 &cfg.rgb_channels,

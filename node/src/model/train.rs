@@ -2,10 +2,11 @@
 //! DeFNet per horizon, warm-started from it (starting exactly as Copy-Last). Poses come from
 //! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
 
-use super::config::ModelConfig;
+use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
-use super::losses::{pyramid_photometric_loss, smoothness, LossWeights, Views};
+use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use super::pose::PoseNet;
 use anyhow::{Context, Result};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -23,10 +24,44 @@ pub enum Stage {
     Forecast { k: usize, oracle: PathBuf },
 }
 
+fn tiny() -> Preset {
+    Preset::Tiny
+}
+
+/// Default weight of the forecast stage's distillation term.
+pub const DEFAULT_DISTILL: f64 = 0.05;
+
+/// Where the view synthesis gets its ego-motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseSource {
+    /// Relative poses from the bags' /tf: metric depth.
+    #[default]
+    Odometry,
+    /// The paper's pose network (PCAB, L_pc), trained jointly with the Oracle: depth up to
+    /// scale (metric via the camera height).
+    Learned,
+}
+
+/// Stage widths of the pose network of a preset (ResNet-18 layout).
+pub fn pose_widths(preset: Preset) -> [i64; 4] {
+    match preset {
+        Preset::Tiny => [16, 32, 64, 128],
+        Preset::Paper => [64, 128, 256, 512],
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
 /// Training options; defaults are what the shipped weights used.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
     pub stage: Stage,
+    /// Network preset of the Oracle stage (the forecast stage takes the Oracle's).
+    #[serde(default = "tiny")]
+    pub preset: Preset,
     pub steps: usize,
     /// Stop after this many minutes even if `steps` are not done.
     pub minutes: Option<f64>,
@@ -41,15 +76,29 @@ pub struct TrainOptions {
     pub flow_noise: f64,
     pub pyramid_levels: usize,
     pub checkpoint_every: usize,
+    /// Forecast stage: weight of the L1 distance between the forecast's disparity logit and
+    /// the frozen Oracle's on the observed frame t+k. Self-supervised: the Oracle never saw a
+    /// depth label; it tells the forecaster what depth view synthesis gives for t+k where the
+    /// photometric loss is uninformative (sky, textureless road, masked pixels).
+    #[serde(default)]
+    pub distill: f64,
+    /// Ego-motion of the view synthesis. The forecast stage takes the Oracle's.
+    #[serde(default)]
+    pub pose_source: PoseSource,
+    /// The pose network's PCAB (off: the paper's no-PCAB ablation).
+    #[serde(default = "yes")]
+    pub pcab: bool,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
 
 impl TrainOptions {
     pub fn new(stage: Stage) -> Self {
+        let stage_is_forecast = stage != Stage::Oracle;
         let lr = if stage == Stage::Oracle { 5e-4 } else { 1e-4 };
         TrainOptions {
             stage,
+            preset: Preset::Tiny,
             steps: 2000,
             minutes: None,
             batch: 8,
@@ -61,6 +110,13 @@ impl TrainOptions {
             flow_noise: 0.5,
             pyramid_levels: 3,
             checkpoint_every: 200,
+            distill: if stage_is_forecast {
+                DEFAULT_DISTILL
+            } else {
+                0.0
+            },
+            pose_source: PoseSource::Odometry,
+            pcab: true,
             resume: false,
         }
     }
@@ -88,8 +144,9 @@ pub struct LogLine {
     pub automask_kept: f64,
 }
 
-fn stack(ts: &[&Tensor]) -> Tensor {
-    Tensor::stack(ts, 0)
+/// A batch of CPU tensors on the training device.
+fn stack(ts: &[&Tensor], device: tch::Device) -> Tensor {
+    Tensor::stack(ts, 0).to_device(device)
 }
 
 /// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses.
@@ -99,12 +156,15 @@ fn view_synthesis_loss(
     logit: &Tensor,
     opt: &TrainOptions,
     cfg: &ModelConfig,
+    device: tch::Device,
+    pose: Option<(&PoseNet, bool)>,
 ) -> (Tensor, [f64; 3]) {
     let target = stack(
         &batch
             .iter()
             .map(|(s, t, _)| &seqs[*s].frames[*t].image)
             .collect::<Vec<_>>(),
+        device,
     );
     let sources: Vec<Tensor> = (0..2)
         .map(|i| {
@@ -113,25 +173,44 @@ fn view_synthesis_loss(
                     .iter()
                     .map(|(s, _, src)| &seqs[*s].frames[src[i]].image)
                     .collect::<Vec<_>>(),
+                device,
             )
         })
         .collect();
-    let poses: Vec<Tensor> = (0..2)
-        .map(|i| {
-            Tensor::stack(
-                &batch
-                    .iter()
-                    .map(|(s, t, src)| relative_pose(&seqs[*s], src[i], *t))
-                    .collect::<Vec<_>>(),
-                0,
-            )
-        })
-        .collect();
+    let odometry = || -> Vec<Tensor> {
+        (0..2)
+            .map(|i| {
+                Tensor::stack(
+                    &batch
+                        .iter()
+                        .map(|(s, t, src)| relative_pose(&seqs[*s], src[i], *t))
+                        .collect::<Vec<_>>(),
+                    0,
+                )
+                .to_device(device)
+            })
+            .collect()
+    };
+    // Learned: T_source_target from the pose net, with L_pc between the past and the future
+    // step while the pose net trains (the sources are target-1 and target+1).
+    let (poses, pc) = match pose {
+        None => (odometry(), None),
+        Some((net, trains)) => {
+            let p: Vec<Tensor> = if trains {
+                sources.iter().map(|s| net.forward(s, &target)).collect()
+            } else {
+                tch::no_grad(|| sources.iter().map(|s| net.forward(s, &target)).collect())
+            };
+            let pc = trains.then(|| pose_consistency(&p[0], &p[1]));
+            (p, pc)
+        }
+    };
     let k = stack(
         &batch
             .iter()
             .map(|(s, _, _)| &seqs[*s].k)
             .collect::<Vec<_>>(),
+        device,
     );
     let depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
     let views = Views {
@@ -150,7 +229,10 @@ fn view_synthesis_loss(
     let smooth = smoothness(&logit.sigmoid(), &target);
     // Keeps the sigmoid out of saturation early on (FACTS.md).
     let reg = logit.mean(Kind::Float).square() * 1e-2;
-    let loss = &photo + &smooth * opt.weights.smoothness + reg;
+    let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
+    if let Some(pc) = pc {
+        loss += pc * opt.weights.pose_consistency;
+    }
     let kept = mask.mean(Kind::Float).double_value(&[]);
     (
         loss,
@@ -220,21 +302,55 @@ pub fn train(
     progress: &indicatif::ProgressBar,
 ) -> Result<Checkpoint> {
     tch::manual_seed(opt.seed as i64);
+    // CUDA when present; the data stay on the CPU and each batch moves.
+    let device = tch::Device::cuda_if_available();
+    tracing::info!(?device, preset = ?opt.preset, "training");
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed);
     std::fs::create_dir_all(out)?;
     let (oracle_vs, oracle, cfg) = match &opt.stage {
         Stage::Oracle => {
-            let vs = nn::VarStore::new(tch::Device::Cpu);
-            let cfg = ModelConfig::tiny(0);
+            let vs = nn::VarStore::new(device);
+            let cfg = ModelConfig::of(opt.preset, 0);
             let o = Oracle::new(&vs.root(), &cfg);
             (vs, o, cfg)
         }
         Stage::Forecast { k, oracle } => {
-            let (vs, o, mut cfg) = load_oracle(oracle)?;
+            let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
             cfg.horizon = *k;
             (vs, o, cfg)
         }
     };
+    // Batch norm (paper preset) learns only while the Oracle itself trains.
+    oracle.encoder.set_train(opt.stage == Stage::Oracle);
+    // The pose net lives in the Oracle's file: trained with it, frozen for the forecasters.
+    let mut opt = opt.clone();
+    let pose_net = match &opt.stage {
+        Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
+            PoseNet::new(
+                &(oracle_vs.root() / "pose"),
+                pose_widths(opt.preset),
+                opt.pcab,
+            )
+        }),
+        Stage::Forecast { oracle: path, .. } => {
+            let o = load_checkpoint(path)?.options;
+            opt.pose_source = o.pose_source;
+            opt.pcab = o.pcab;
+            if o.pose_source == PoseSource::Learned {
+                // The variables outlive their store: tensors are reference counted.
+                let mut pvs = nn::VarStore::new(device);
+                let net = PoseNet::new(&(pvs.root() / "pose"), pose_widths(cfg.preset), o.pcab);
+                pvs.load(path)
+                    .with_context(|| format!("loading the pose net from {}", path.display()))?;
+                pvs.freeze();
+                Some(net)
+            } else {
+                None
+            }
+        }
+    };
+    let opt = &opt;
+    let pose_trains = opt.stage == Stage::Oracle;
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
     let seqs: Vec<Sequence> = bags
@@ -259,7 +375,7 @@ pub fn train(
         "sequences too short for horizon {k}"
     );
 
-    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     let defnet = match &opt.stage {
         Stage::Oracle => None,
         Stage::Forecast { .. } => {
@@ -317,10 +433,19 @@ pub fn train(
                         .iter()
                         .map(|(s, t, _)| &seqs[*s].frames[*t].image)
                         .collect::<Vec<_>>(),
+                    device,
                 );
                 let logit = oracle.forward(&img);
                 let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
-                view_synthesis_loss(&seqs, &b, &logit, opt, &cfg)
+                view_synthesis_loss(
+                    &seqs,
+                    &b,
+                    &logit,
+                    opt,
+                    &cfg,
+                    device,
+                    pose_net.as_ref().map(|p| (p, pose_trains)),
+                )
             }
             Some(net) => {
                 let idx: Vec<Vec<usize>> = batch.iter().map(|(_, t, _)| window(&cfg, *t)).collect();
@@ -332,6 +457,7 @@ pub fn train(
                                 .zip(&idx)
                                 .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].image)
                                 .collect::<Vec<_>>(),
+                            device,
                         );
                         tch::no_grad(|| oracle.encoder.forward(&normalise(&img)))
                     })
@@ -344,6 +470,7 @@ pub fn train(
                                 .zip(&idx)
                                 .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].flow)
                                 .collect::<Vec<_>>(),
+                            device,
                         );
                         net.encode_flow(&noisy_flow(&f, opt.flow_noise))
                     })
@@ -351,7 +478,26 @@ pub fn train(
                 let out = net.forward(&rgb, &flow, cfg.height, cfg.width);
                 let b: Vec<(usize, usize, [usize; 2])> =
                     batch.iter().map(|(s, t, src)| (*s, t + k, *src)).collect();
-                view_synthesis_loss(&seqs, &b, &out.logit, opt, &cfg)
+                let (mut loss, terms) = view_synthesis_loss(
+                    &seqs,
+                    &b,
+                    &out.logit,
+                    opt,
+                    &cfg,
+                    device,
+                    pose_net.as_ref().map(|p| (p, pose_trains)),
+                );
+                if opt.distill > 0.0 {
+                    let future = stack(
+                        &b.iter()
+                            .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+                            .collect::<Vec<_>>(),
+                        device,
+                    );
+                    let teacher = tch::no_grad(|| oracle.forward(&future));
+                    loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
+                }
+                (loss, terms)
             }
         };
         // Cosine decay to a tenth over the budget (steps or minutes, whichever ends first), and

@@ -82,8 +82,14 @@ pub fn load_backend(p: &NodeParams) -> Result<Backend> {
         );
         forecaster.set_window(window, stride);
     }
+    let learned = crate::model::train::load_checkpoint(&p.weights.join("oracle.safetensors"))?
+        .options
+        .pose_source
+        == crate::model::train::PoseSource::Learned;
     let scaling = match p.scale_mode {
-        // Every shipped and `defnet train`-made model uses odometry poses: metric.
+        // Odometry-trained weights (all shipped ones) are metric; learned-pose weights are
+        // made metric by the camera height.
+        ScaleParam::Auto if learned => Scaling::CameraHeight(p.camera_height_m),
         ScaleParam::Auto | ScaleParam::Odometry => Scaling::Odometry,
         ScaleParam::Relative => Scaling::Relative,
         ScaleParam::CameraHeight => Scaling::CameraHeight(p.camera_height_m),
