@@ -68,13 +68,18 @@ impl Metrics {
 
 /// Per-image mean of metrics.
 #[derive(Debug, Clone, Default)]
-struct Mean {
+pub struct Mean {
     sum: Metrics,
     n: usize,
 }
 
 impl Mean {
-    fn add(&mut self, m: Metrics) {
+    /// Images added.
+    pub fn count(&self) -> usize {
+        self.n
+    }
+
+    pub fn add(&mut self, m: Metrics) {
         let s = &mut self.sum;
         s.a1 += m.a1;
         s.a2 += m.a2;
@@ -86,7 +91,7 @@ impl Mean {
         self.n += 1;
     }
 
-    fn get(&self) -> Metrics {
+    pub fn get(&self) -> Metrics {
         let n = self.n.max(1) as f64;
         let s = &self.sum;
         Metrics {

@@ -7,7 +7,8 @@ use super::resnext::{self, ResNeXt50};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn::Conv2D {
+/// A k x k conv with "same" padding and a bias.
+pub(crate) fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn::Conv2D {
     nn::conv2d(
         p,
         cin,

@@ -3,23 +3,9 @@
 //! (axis-angle, translation), scaled small at the start as in monodepth2.
 
 use super::losses::transform_from_vec;
-use super::nets::normalise;
+use super::nets::{conv, normalise};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
-
-fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn::Conv2D {
-    nn::conv2d(
-        p,
-        cin,
-        cout,
-        k,
-        nn::ConvConfig {
-            stride,
-            padding: k / 2,
-            ..Default::default()
-        },
-    )
-}
 
 /// Pose channel-attention block (DESIGN.md 3): three 3x3 convs give Q, K, V; a C x C channel
 /// affinity softmax(Q K^T) reweights V; a pooled sigmoid of the result gives per-channel
@@ -60,8 +46,8 @@ impl Pcab {
         let v = self.v.forward(x).view([b, c, n]);
         let affinity = (q.matmul(&k.transpose(1, 2)) * 4.0).softmax(-1, Kind::Float);
         let attended = affinity.matmul(&v); // B x C x n
-        // Standardised over the channels before the sigmoid, so it cannot saturate (a raw
-        // pooled V drifted to w = 1 everywhere and froze the block within 60 Adam steps).
+                                            // Standardised over the channels before the sigmoid, so it cannot saturate (a raw
+                                            // pooled V drifted to w = 1 everywhere and froze the block within 60 Adam steps).
         let pooled = attended.mean_dim([2i64].as_slice(), false, Kind::Float);
         let mean = pooled.mean_dim([1i64].as_slice(), true, Kind::Float);
         let std = pooled

@@ -4,7 +4,7 @@
 pub mod compare;
 
 use crate::bag::{BagMessage, BagReader, BagWriter, MessageFilter, QosProfile, TopicId};
-use crate::model::eval::{to_gt_size, Metrics};
+use crate::model::eval::{to_gt_size, Mean, Metrics};
 use crate::pipeline::diagnostics::{Percentiles, Reason};
 use crate::pipeline::outputs::ForecastOutput;
 use crate::pipeline::params::NodeParams;
@@ -139,7 +139,7 @@ fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
 #[derive(Default)]
 struct Accuracy {
     pending: Vec<(usize, i64, i64, Tensor)>,
-    sums: BTreeMap<usize, (Metrics, usize)>,
+    sums: BTreeMap<usize, Mean>,
 }
 
 impl Accuracy {
@@ -166,16 +166,7 @@ impl Accuracy {
             if (target - stamp).abs() <= dt / 2 {
                 let pred = to_gt_size(&depth, (gt.width, gt.height));
                 if let Some(m) = Metrics::of(&values, &pred) {
-                    let e = self.sums.entry(k).or_default();
-                    let s = &mut e.0;
-                    s.a1 += m.a1;
-                    s.a2 += m.a2;
-                    s.a3 += m.a3;
-                    s.abs_rel += m.abs_rel;
-                    s.sq_rel += m.sq_rel;
-                    s.rmse += m.rmse;
-                    s.rmse_log += m.rmse_log;
-                    e.1 += 1;
+                    self.sums.entry(k).or_default().add(m);
                 }
             } else if target > stamp {
                 keep.push((k, target, dt, depth));
@@ -187,24 +178,7 @@ impl Accuracy {
     fn means(&self) -> BTreeMap<usize, (Metrics, usize)> {
         self.sums
             .iter()
-            .map(|(k, (s, n))| {
-                let d = *n as f64;
-                (
-                    *k,
-                    (
-                        Metrics {
-                            a1: s.a1 / d,
-                            a2: s.a2 / d,
-                            a3: s.a3 / d,
-                            abs_rel: s.abs_rel / d,
-                            sq_rel: s.sq_rel / d,
-                            rmse: s.rmse / d,
-                            rmse_log: s.rmse_log / d,
-                        },
-                        *n,
-                    ),
-                )
-            })
+            .map(|(k, m)| (*k, (m.get(), m.count())))
             .collect()
     }
 }
