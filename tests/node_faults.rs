@@ -24,32 +24,8 @@ struct Drive {
 }
 
 fn drive() -> Drive {
-    let r = BagReader::open(repo().join("bags/sample")).unwrap();
-    let mut info = None;
-    let mut images = BTreeMap::new();
-    let mut flows = BTreeMap::new();
-    for m in r.messages(MessageFilter::all()) {
-        let m = m.unwrap();
-        match m.channel.topic.as_str() {
-            "/camera/camera_info" => info = Some(m.decode::<CameraInfo>().unwrap()),
-            "/camera/image_raw" => {
-                let i: Image = m.decode().unwrap();
-                images.insert(i.header.stamp.as_nanos(), i);
-            }
-            "/camera/flow" => {
-                let i: Image = m.decode().unwrap();
-                flows.insert(i.header.stamp.as_nanos(), i);
-            }
-            _ => {}
-        }
-    }
-    Drive {
-        info: info.unwrap(),
-        frames: images
-            .into_iter()
-            .map(|(s, i)| (i, flows.remove(&s).unwrap()))
-            .collect(),
-    }
+    let (info, frames) = defnet::replay::load_frames(&repo().join("bags/sample")).unwrap();
+    Drive { info, frames }
 }
 
 fn pipeline() -> Pipeline {

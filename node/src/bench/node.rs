@@ -5,7 +5,6 @@
 //! output paths side by side. Input stamps are rewritten to the send time, so latency is
 //! end to end on one host clock.
 
-use crate::bag::{BagReader, MessageFilter};
 use crate::pipeline::diagnostics::Percentiles;
 use crate::pipeline::params::NodeParams;
 use crate::ros::dds;
@@ -15,8 +14,7 @@ use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::ipc::{DepthSubscriber, ServiceConfig};
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
 use futures::StreamExt;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -103,40 +101,6 @@ impl Drop for NodeChild {
     }
 }
 
-fn load_frames(bag: &Path) -> Result<(CameraInfo, Vec<(Image, Image)>)> {
-    let r = BagReader::open(bag)?;
-    let mut info = None;
-    let mut images = BTreeMap::new();
-    let mut flows = BTreeMap::new();
-    for m in r.messages(MessageFilter::all().topics([
-        crate::topics::IMAGE,
-        crate::topics::FLOW,
-        crate::topics::CAMERA_INFO,
-    ])) {
-        let m = m?;
-        match m.channel.topic.as_str() {
-            crate::topics::CAMERA_INFO => info = Some(m.decode::<CameraInfo>()?),
-            crate::topics::IMAGE => {
-                let i: Image = m.decode()?;
-                images.insert(i.header.stamp.as_nanos(), i);
-            }
-            _ => {
-                let i: Image = m.decode()?;
-                flows.insert(i.header.stamp.as_nanos(), i);
-            }
-        }
-    }
-    let frames: Vec<(Image, Image)> = images
-        .into_iter()
-        .filter_map(|(s, i)| flows.remove(&s).map(|f| (i, f)))
-        .collect();
-    let info = info.context("the bag has no camera_info")?;
-    if frames.len() < 2 {
-        bail!("the bag has fewer than 2 image+flow frames");
-    }
-    Ok((info, frames))
-}
-
 fn stats(arrivals: &[(i64, i64)], sent: &[i64], expected: usize) -> PathStats {
     let sent: std::collections::HashSet<i64> = sent.iter().copied().collect();
     let mut mine: Vec<(i64, i64)> = arrivals
@@ -178,7 +142,7 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
     if !params.horizons.contains(&opts.k) {
         bail!("the params do not forecast k={}", opts.k);
     }
-    let (info, frames) = load_frames(&opts.bag)?;
+    let (info, frames) = crate::replay::load_frames(&opts.bag)?;
     let exe = std::env::current_exe()?;
     let child = Command::new(exe)
         .args(["node", "--params"])

@@ -81,7 +81,12 @@ impl ForecastOutput {
 
     /// `defnet_msgs/DepthForecast` wrapping [`ForecastOutput::image_msg`].
     pub fn forecast_msg(&self) -> DepthForecast {
-        let depth = self.image_msg();
+        self.forecast_msg_with(self.image_msg())
+    }
+
+    /// `defnet_msgs/DepthForecast` around an already built [`ForecastOutput::image_msg`]
+    /// (publishers need both messages; this saves a second copy out of the tensor).
+    pub fn forecast_msg_with(&self, depth: Image) -> DepthForecast {
         DepthForecast {
             header: depth.header.clone(),
             source_stamp: Time::from_nanos(self.source_stamp_ns),

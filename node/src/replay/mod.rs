@@ -10,7 +10,7 @@ use crate::pipeline::outputs::ForecastOutput;
 use crate::pipeline::params::NodeParams;
 use crate::pipeline::{Input, Pipeline};
 use crate::topics;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::diagnostic_msgs::DiagnosticArray;
@@ -183,6 +183,42 @@ impl Accuracy {
     }
 }
 
+/// The camera_info and the (image, flow) pairs of a bag, in stamp order, decoded: for
+/// feeding a bag over DDS (`defnet bench node`) or frame by frame (tests).
+pub fn load_frames(bag: &Path) -> Result<(CameraInfo, Vec<(Image, Image)>)> {
+    let r = BagReader::open(bag)?;
+    let mut info = None;
+    let mut images = BTreeMap::new();
+    let mut flows = BTreeMap::new();
+    for m in r.messages(MessageFilter::all().topics([
+        crate::topics::IMAGE,
+        crate::topics::FLOW,
+        crate::topics::CAMERA_INFO,
+    ])) {
+        let m = m?;
+        match m.channel.topic.as_str() {
+            crate::topics::CAMERA_INFO => info = Some(m.decode::<CameraInfo>()?),
+            crate::topics::IMAGE => {
+                let i: Image = m.decode()?;
+                images.insert(i.header.stamp.as_nanos(), i);
+            }
+            _ => {
+                let i: Image = m.decode()?;
+                flows.insert(i.header.stamp.as_nanos(), i);
+            }
+        }
+    }
+    let frames: Vec<(Image, Image)> = images
+        .into_iter()
+        .filter_map(|(s, i)| flows.remove(&s).map(|f| (i, f)))
+        .collect();
+    let info = info.context("the bag has no camera_info")?;
+    if frames.len() < 2 {
+        bail!("the bag has fewer than 2 image+flow frames");
+    }
+    Ok((info, frames))
+}
+
 /// Decodes a bag message into a pipeline input, if it is on one of the input topics.
 fn input_of(p: &NodeParams, msg: &BagMessage) -> Option<Result<Input, String>> {
     let t = msg.channel.topic.as_str();
@@ -259,8 +295,9 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
             Some(Ok(input)) => pipeline.handle(input, Instant::now()),
         };
         for f in &out {
-            writer.write(outputs.depth[&f.k], log, &f.image_msg())?;
-            writer.write(outputs.forecast[&f.k], log, &f.forecast_msg())?;
+            let img = f.image_msg();
+            writer.write(outputs.depth[&f.k], log, &img)?;
+            writer.write(outputs.forecast[&f.k], log, &f.forecast_msg_with(img))?;
             accuracy.forecast(f);
             *forecasts.entry(f.k).or_default() += 1;
         }

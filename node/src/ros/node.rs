@@ -316,7 +316,7 @@ fn model_thread(
         for f in &done.outputs {
             if let Some((pi, pf)) = outputs.get(&f.k) {
                 let img = f.image_msg();
-                let fc = f.forecast_msg();
+                let fc = f.forecast_msg_with(img.clone());
                 if let Some(rec) = &rec {
                     let t = now_ns();
                     rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
