@@ -164,6 +164,19 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // The pose net is checked against the drive's /tf: a cosine and a scale.
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("Learned pose net against /tf"))
+        .unwrap_or_else(|| panic!("no pose check in {text}"));
+    let cos: f64 = line
+        .split("direction cos ")
+        .nth(1)
+        .and_then(|r| r.split(',').next())
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{line}"));
+    assert!((-1.0..=1.0).contains(&cos), "{line}");
     let t: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(

@@ -22,12 +22,12 @@ const TINY: SynthParams = SynthParams {
     stops: true,
 };
 
-/// Copies a bag without its ground-truth depth topic.
-fn without_depth(src: &Path, dst: &Path) {
+/// Copies a bag without the topics in `drop`.
+fn without(src: &Path, dst: &Path, drop: &[&str]) {
     let mut out = BagWriter::create(dst).unwrap();
     for m in BagReader::open(src).unwrap().messages(MessageFilter::all()) {
         let m = m.unwrap();
-        if m.channel.topic == topics::DEPTH_GT {
+        if drop.contains(&m.channel.topic.as_str()) {
             continue;
         }
         let ty = defnet_msgs::all_types()
@@ -75,7 +75,7 @@ fn train_without_depth_labels_then_eval() {
     let with_depth = dir.path().join("with_depth");
     write_sequence(&TINY, 4, &with_depth, || {}).unwrap();
     let train_bag = dir.path().join("no_depth");
-    without_depth(&with_depth, &train_bag);
+    without(&with_depth, &train_bag, &[topics::DEPTH_GT]);
     assert!(BagReader::open(&train_bag)
         .unwrap()
         .messages(MessageFilter::all())
@@ -255,4 +255,74 @@ fn bf16_forecasts_match_f32_on_the_cpu() {
     assert_eq!(b.kind(), Kind::Float);
     let rel = ((&a - &b).abs() / &a).mean(Kind::Float).double_value(&[]);
     assert!(rel < 0.05, "bf16 differs from f32 by {rel} on average");
+}
+
+#[test]
+fn depth_to_logit_inverts_logit_to_depth() {
+    use defnet::model::nets::logit_to_depth;
+    use defnet::model::train::depth_to_logit;
+    for d in [0.5, 10.0, 60.0] {
+        let logit = depth_to_logit(d, 0.1, 100.0);
+        let back =
+            logit_to_depth(&Tensor::from_slice(&[logit as f32]), 0.1, 100.0).double_value(&[0]);
+        assert!((back - d).abs() / d < 1e-4, "{d} m -> {logit} -> {back} m");
+    }
+}
+
+#[test]
+fn unit_scale_removes_the_scale_of_each_image() {
+    use defnet::model::train::unit_scale;
+    tch::manual_seed(9);
+    let d = Tensor::rand([2, 1, 8, 16], (Kind::Float, tch::Device::Cpu)) * 20.0 + 1.0;
+    let scaled = Tensor::cat(&[d.narrow(0, 0, 1) * 3.0, d.narrow(0, 1, 1) * 0.01], 0);
+    let (a, b) = (unit_scale(&d), unit_scale(&scaled));
+    assert!((&a - &b).abs().max().double_value(&[]) < 1e-4);
+    let log_mean = a.log().view([2, -1]).mean_dim(1, false, Kind::Float);
+    assert!(log_mean.abs().max().double_value(&[]) < 1e-5);
+    // No gradient along the overall scale: d/ds L(unit_scale(s * d)) = 0 at s = 1.
+    let s = Tensor::from_slice(&[1.0f32]).set_requires_grad(true);
+    let loss = (unit_scale(&(&d * &s)) - 0.5).square().sum(Kind::Float);
+    loss.backward();
+    assert!(s.grad().abs().double_value(&[0]) < 1e-3, "{:?}", s.grad());
+}
+
+#[test]
+fn drives_without_odometry_train_with_learned_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full");
+    write_sequence(&TINY, 5, &full, || {}).unwrap();
+    let bag = dir.path().join("no_tf");
+    without(&full, &bag, &[topics::DEPTH_GT, topics::TF]);
+    let train = |extra: &[&str], out: &Path| {
+        defnet()
+            .args([
+                "train", "--stage", "oracle", "--steps", "2", "--batch", "2", "--data",
+            ])
+            .arg(&bag)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // Odometry asked for explicitly: a clear error naming the bag and the way out.
+    let out = train(&["--pose-source", "odometry"], &dir.path().join("odo"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("no_tf") && err.contains("--pose-source learned"),
+        "{err}"
+    );
+    // By default the missing /tf selects the learned pose net.
+    let models = dir.path().join("auto");
+    let out = train(&[], &models);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models.join("oracle.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["options"]["pose_source"], "learned", "{json}");
 }

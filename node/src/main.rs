@@ -344,6 +344,13 @@ fn eval(args: EvalArgs) -> Result<()> {
     )?;
     println!("{} test forecasts from {}", images, args.data.display());
     print!("{}", defnet::model::eval::markdown(&table));
+    if let Some(p) = defnet::model::eval::pose_check(&args.data, &oracle)? {
+        println!(
+            "\nLearned pose net against /tf on {} test frame pairs: translation direction cos {:.3}, \
+             scale |t| / |t_tf| {:.3} (median; spread {:.2})",
+            p.pairs, p.direction_cos, p.scale, p.scale_spread
+        );
+    }
     if let Some(path) = args.json {
         std::fs::write(&path, serde_json::to_string_pretty(&table)?)?;
     }
@@ -405,12 +412,16 @@ struct TrainArgs {
     /// logit and the frozen Oracle's on the real frame t+k (0 turns it off).
     #[arg(long, default_value_t = defnet::model::train::DEFAULT_DISTILL)]
     distill: f64,
-    /// Oracle stage: ego-motion from the bags' /tf (metric depth) or the learned pose net.
-    #[arg(long, value_enum, default_value = "odometry")]
-    pose_source: defnet::model::train::PoseSource,
+    /// Oracle stage: ego-motion from the bags' /tf (metric depth) or the learned pose net
+    /// (default: odometry when every training bag has /tf poses, learned otherwise).
+    #[arg(long, value_enum)]
+    pose_source: Option<defnet::model::train::PoseSource>,
     /// Oracle stage with learned poses: leave out the PCAB (the paper's ablation).
     #[arg(long)]
     no_pcab: bool,
+    /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
+    #[arg(long)]
+    threads: Option<i32>,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -422,6 +433,23 @@ struct TrainArgs {
 fn train(args: TrainArgs) -> Result<()> {
     use defnet::model::losses::LossWeights;
     use defnet::model::train::{self as tr, Stage, TrainOptions};
+    let pose_source = match args.pose_source {
+        Some(p) => p,
+        None => {
+            let bags = defnet::model::data::dataset_bags(&args.data, "train")?;
+            let mut all = !bags.is_empty();
+            for b in &bags {
+                all &= defnet::model::data::bag_has_poses(b)?;
+            }
+            let p = if all {
+                tr::PoseSource::Odometry
+            } else {
+                tr::PoseSource::Learned
+            };
+            tracing::info!(pose_source = ?p, "pose source from the training bags' /tf");
+            p
+        }
+    };
     let options = |stage: Stage| {
         let mut o = TrainOptions::new(stage);
         o.steps = args.steps;
@@ -433,7 +461,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_noise = args.flow_noise;
         o.distill = args.distill;
         o.preset = args.preset;
-        o.pose_source = args.pose_source;
+        o.pose_source = pose_source;
         o.pcab = !args.no_pcab;
         o.resume = args.resume;
         if args.paper_weights {
@@ -457,7 +485,7 @@ fn train(args: TrainArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| args.out.join("oracle.safetensors"));
     if matches!(args.stage, TrainStage::All | TrainStage::Oracle) {
-        tch::set_num_threads(2);
+        tch::set_num_threads(args.threads.unwrap_or(2));
         let c = tr::train(
             &args.data,
             &args.out,
@@ -475,7 +503,7 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     if matches!(args.stage, TrainStage::All | TrainStage::Forecast) {
         // One thread per job: two single-threaded jobs use 2 cores better than one job with two.
-        tch::set_num_threads(1);
+        tch::set_num_threads(args.threads.unwrap_or(1));
         std::thread::scope(|scope| -> Result<()> {
             let jobs: Vec<_> = args
                 .horizons

@@ -24,8 +24,8 @@ pub struct Frame {
     /// 2 x H x W, pixels of the model resolution: flow from the previous frame to this one, on
     /// the previous frame's grid.
     pub flow: Tensor,
-    /// `T_world_camera` from /tf.
-    pub pose: Isometry3<f64>,
+    /// `T_world_camera` from /tf; `None` in drives recorded without odometry.
+    pub pose: Option<Isometry3<f64>>,
     /// Ground-truth depth at the bag's resolution (metres), evaluation only.
     pub depth_gt: Option<Vec<f32>>,
 }
@@ -61,8 +61,8 @@ fn pose_of(tf: &TFMessage) -> Option<Isometry3<f64>> {
     ))
 }
 
-/// Loads one bag as a sequence at the model's resolution. Frames need an image, a flow field
-/// and a camera pose with the same stamp.
+/// Loads one bag as a sequence at the model's resolution. Frames need an image and a flow
+/// field with the same stamp, and take the camera pose of that stamp when /tf has one.
 pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Result<Sequence> {
     let reader = BagReader::open(bag)?;
     let mut wanted = vec![topics::IMAGE, topics::FLOW, topics::TF, topics::CAMERA_INFO];
@@ -105,7 +105,7 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
     let k = k_tensor(scaled_intrinsics(&info, w, h));
     let mut frames = Vec::new();
     for (stamp, image) in &images {
-        let (Some(flow), Some(pose)) = (flows.get(stamp), poses.get(stamp)) else {
+        let Some(flow) = flows.get(stamp) else {
             continue;
         };
         if (image.width, image.height) != (sw, sh) || (flow.width, flow.height) != (sw, sh) {
@@ -123,13 +123,13 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
             stamp_ns: *stamp,
             image: image_tensor(image, h, w)?,
             flow: f,
-            pose: *pose,
+            pose: poses.get(stamp).copied(),
             depth_gt,
         });
     }
     if frames.len() < 2 {
         bail!(
-            "{}: fewer than 2 frames with image, flow and /tf",
+            "{}: fewer than 2 frames with both an image and a flow field",
             bag.display()
         );
     }
@@ -143,6 +143,25 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
         k,
         source_size: (sw, sh),
     })
+}
+
+impl Sequence {
+    /// Whether every frame has a camera pose (odometry-trained view synthesis needs them).
+    pub fn has_poses(&self) -> bool {
+        self.frames.iter().all(|f| f.pose.is_some())
+    }
+}
+
+/// Whether `bag` records camera poses on /tf (reads that topic only, up to the first).
+pub fn bag_has_poses(bag: &Path) -> Result<bool> {
+    let reader = BagReader::open(bag)?;
+    for msg in reader.messages(MessageFilter::all().topics([topics::TF])) {
+        let m: TFMessage = msg?.decode()?;
+        if pose_of(&m).is_some() {
+            return Ok(true);
+        }
+    }
+    Ok(false)
 }
 
 /// Bags of a dataset folder for `split` (`train`, `val`, `test`): from `manifest.json` when
@@ -169,13 +188,15 @@ pub fn dataset_bags(path: &Path, split: &str) -> Result<Vec<PathBuf>> {
     Ok(bags)
 }
 
-/// `T_source_target` (4 x 4 tensor) mapping camera points of frame `target` into frame `source`.
-pub fn relative_pose(seq: &Sequence, source: usize, target: usize) -> Tensor {
-    let m = (seq.frames[source].pose.inverse() * seq.frames[target].pose).to_homogeneous();
+/// `T_source_target` (4 x 4 tensor) mapping camera points of frame `target` into frame
+/// `source`; `None` when either frame has no pose.
+pub fn relative_pose(seq: &Sequence, source: usize, target: usize) -> Option<Tensor> {
+    let (s, t) = (seq.frames[source].pose?, seq.frames[target].pose?);
+    let m = (s.inverse() * t).to_homogeneous();
     let v: Vec<f32> = (0..4)
         .flat_map(|r| (0..4).map(move |c| m[(r, c)] as f32))
         .collect();
-    Tensor::from_slice(&v).view([4, 4])
+    Some(Tensor::from_slice(&v).view([4, 4]))
 }
 
 /// Window frame indices (oldest first) ending at `t`.

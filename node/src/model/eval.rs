@@ -3,7 +3,7 @@
 //! median scaling and, separately, in metric scale (raw output of odometry-trained models).
 
 use super::config::ModelConfig;
-use super::data::{dataset_bags, load_sequence, window, DepthLabels, Sequence};
+use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
@@ -164,7 +164,8 @@ pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
 }
 
 /// Depth of frame t forward-warped by the ego-motion of the last frame step extrapolated k
-/// steps (constant velocity), z-buffered; holes keep the unwarped depth.
+/// steps (constant velocity), z-buffered; holes keep the unwarped depth. `None` without
+/// odometry for frames t-1 and t.
 pub fn constant_velocity_warp(
     seq: &Sequence,
     t: usize,
@@ -172,11 +173,11 @@ pub fn constant_velocity_warp(
     depth: &[f32],
     h: usize,
     w: usize,
-) -> Vec<f32> {
+) -> Option<Vec<f32>> {
     let kv = Vec::<f32>::try_from(&seq.k.contiguous().view([-1])).unwrap_or_default();
     let kmat = Matrix3::from_row_slice(&kv.iter().map(|&x| x as f64).collect::<Vec<_>>());
     let kinv = kmat.try_inverse().unwrap_or_else(Matrix3::identity);
-    let step = seq.frames[t].pose.inverse() * seq.frames[t - 1].pose; // T_{t, t-1}
+    let step = seq.frames[t].pose?.inverse() * seq.frames[t - 1].pose?; // T_{t, t-1}
     let mut motion = nalgebra::Isometry3::identity();
     for _ in 0..k {
         motion = step * motion;
@@ -197,10 +198,12 @@ pub fn constant_velocity_warp(
             }
         }
     }
-    out.iter()
-        .zip(depth)
-        .map(|(&o, &d)| if o.is_finite() { o } else { d })
-        .collect()
+    Some(
+        out.iter()
+            .zip(depth)
+            .map(|(&o, &d)| if o.is_finite() { o } else { d })
+            .collect(),
+    )
 }
 
 /// A forecaster for one horizon, loaded from its weights.
@@ -311,11 +314,18 @@ pub fn evaluate(
                     ];
                     let d_t = Vec::<f32>::try_from(&oracle_depth[t].contiguous().view([-1]))
                         .unwrap_or_default();
-                    let cv = constant_velocity_warp(&seq, t, k, &d_t, h as usize, w as usize);
-                    preds.push((
-                        "cv_warp".into(),
-                        to_gt_size(&Tensor::from_slice(&cv).view([1, 1, h, w]), seq.source_size),
-                    ));
+                    // Drives without odometry have no constant-velocity baseline.
+                    if let Some(cv) =
+                        constant_velocity_warp(&seq, t, k, &d_t, h as usize, w as usize)
+                    {
+                        preds.push((
+                            "cv_warp".into(),
+                            to_gt_size(
+                                &Tensor::from_slice(&cv).view([1, 1, h, w]),
+                                seq.source_size,
+                            ),
+                        ));
+                    }
                     let idx = window(&cfg, t);
                     for (i, net) in nets.iter().filter(|n| n.k == k).enumerate() {
                         let rgb: Vec<Vec<Tensor>> = idx
@@ -373,6 +383,80 @@ pub fn evaluate(
             .insert(method, m.get());
     }
     Ok((table, images))
+}
+
+/// How a learned pose net's frame-to-frame motion compares with the bags' /tf.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct PoseCheck {
+    /// Consecutive test frame pairs compared (the camera moved more than 5 cm).
+    pub pairs: usize,
+    /// Mean cosine between the predicted and the /tf translation direction (1: same).
+    pub direction_cos: f64,
+    /// Median of |t_pred| / |t_tf|: the learned scale (free: the depth has the same factor).
+    pub scale: f64,
+    /// Median spread of that ratio, |ratio / scale - 1|: 0 when the scale is consistent.
+    pub scale_spread: f64,
+}
+
+/// [`PoseCheck`] of the pose net saved with a learned-pose Oracle, on the test split of
+/// `data`; `None` for odometry-trained Oracles or test drives without /tf.
+pub fn pose_check(data: &Path, oracle_path: &Path) -> Result<Option<PoseCheck>> {
+    use super::pose::PoseNet;
+    use super::train::pose_widths;
+    let o = load_checkpoint(oracle_path)?;
+    if o.options.pose_source != PoseSource::Learned {
+        return Ok(None);
+    }
+    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let net = PoseNet::new(
+        &(vs.root() / "pose"),
+        pose_widths(o.config.preset),
+        o.options.pcab,
+    );
+    vs.load(oracle_path)
+        .with_context(|| format!("loading the pose net from {}", oracle_path.display()))?;
+    let (mut cos, mut ratios) = (Vec::new(), Vec::new());
+    for bag in dataset_bags(data, "test")? {
+        let seq = load_sequence(&bag, &o.config, DepthLabels::Never)?;
+        tch::no_grad(|| {
+            for t in 1..seq.frames.len() {
+                let Some(odo) = relative_pose(&seq, t - 1, t) else {
+                    continue;
+                };
+                let (src, tgt) = (
+                    seq.frames[t - 1].image.unsqueeze(0),
+                    seq.frames[t].image.unsqueeze(0),
+                );
+                let pred = net.forward(&src, &tgt).squeeze_dim(0);
+                let tr = |m: &Tensor| {
+                    Vec::<f32>::try_from(&m.narrow(0, 0, 3).select(1, 3).contiguous())
+                        .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                        .unwrap_or_else(|_| Vector3::zeros())
+                };
+                let (tp, to) = (tr(&pred), tr(&odo));
+                if to.norm() > 0.05 && tp.norm() > 0.0 {
+                    cos.push(tp.dot(&to) / (tp.norm() * to.norm()));
+                    ratios.push((tp.norm() / to.norm()) as f32);
+                }
+            }
+        });
+    }
+    if cos.is_empty() {
+        return Ok(None);
+    }
+    let scale = median(ratios.clone()) as f64;
+    let spread = median(
+        ratios
+            .iter()
+            .map(|r| ((*r as f64 / scale) - 1.0).abs() as f32)
+            .collect(),
+    ) as f64;
+    Ok(Some(PoseCheck {
+        pairs: cos.len(),
+        direction_cos: cos.iter().sum::<f64>() / cos.len() as f64,
+        scale,
+        scale_spread: spread,
+    }))
 }
 
 /// PNG strip for a person: frame t | ground truth t+k | forecast | Copy-Last | forecast error

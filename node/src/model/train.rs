@@ -29,7 +29,7 @@ fn tiny() -> Preset {
 }
 
 /// Default weight of the forecast stage's distillation term.
-pub const DEFAULT_DISTILL: f64 = 0.05;
+pub const DEFAULT_DISTILL: f64 = 0.2;
 
 /// Where the view synthesis gets its ego-motion.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -88,9 +88,18 @@ pub struct TrainOptions {
     /// The pose network's PCAB (off: the paper's no-PCAB ablation).
     #[serde(default = "yes")]
     pub pcab: bool,
+    /// Depth (metres) that the anti-saturation prior pulls the mean disparity logit towards.
+    /// `None`: logit 0, i.e. about 0.2 m with the tiny range, which the first shipped Oracles
+    /// used; it parked the automasked sky at the near end and, with learned poses (scale
+    /// free), dragged the whole depth there.
+    #[serde(default)]
+    pub prior_depth: Option<f64>,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
+
+/// Default of [`TrainOptions::prior_depth`], metres: a typical depth of a driving scene.
+pub const DEFAULT_PRIOR_DEPTH: f64 = 10.0;
 
 impl TrainOptions {
     pub fn new(stage: Stage) -> Self {
@@ -117,6 +126,7 @@ impl TrainOptions {
             },
             pose_source: PoseSource::Odometry,
             pcab: true,
+            prior_depth: Some(DEFAULT_PRIOR_DEPTH),
             resume: false,
         }
     }
@@ -183,7 +193,10 @@ fn view_synthesis_loss(
                 Tensor::stack(
                     &batch
                         .iter()
-                        .map(|(s, t, src)| relative_pose(&seqs[*s], src[i], *t))
+                        .map(|(s, t, src)| {
+                            relative_pose(&seqs[*s], src[i], *t)
+                                .expect("training checked that every sequence has poses")
+                        })
                         .collect::<Vec<_>>(),
                     0,
                 )
@@ -213,6 +226,11 @@ fn view_synthesis_loss(
         device,
     );
     let depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
+    let depth = if pose.is_some() {
+        unit_scale(&depth)
+    } else {
+        depth
+    };
     let views = Views {
         target: &target,
         sources: &sources,
@@ -227,8 +245,12 @@ fn view_synthesis_loss(
         opt.automask,
     );
     let smooth = smoothness(&logit.sigmoid(), &target);
-    // Keeps the sigmoid out of saturation early on (FACTS.md).
-    let reg = logit.mean(Kind::Float).square() * 1e-2;
+    // Keeps the sigmoid out of saturation early on (FACTS.md), around a plausible depth: a
+    // prior at logit 0 (0.2 m) pushed the automasked sky to the near end to balance the mean.
+    let prior = opt
+        .prior_depth
+        .map_or(0.0, |d| depth_to_logit(d, cfg.min_depth, cfg.max_depth));
+    let reg = (logit.mean(Kind::Float) - prior).square() * 1e-2;
     let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
     if let Some(pc) = pc {
         loss += pc * opt.weights.pose_consistency;
@@ -238,6 +260,30 @@ fn view_synthesis_loss(
         loss,
         [photo.double_value(&[]), smooth.double_value(&[]), kept],
     )
+}
+
+/// The disparity logit whose depth is `depth` metres (inverse of `logit_to_depth`).
+pub fn depth_to_logit(depth: f64, min_depth: f64, max_depth: f64) -> f64 {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    let s = ((1.0 / depth - min_disp) / (max_disp - min_disp)).clamp(1e-6, 1.0 - 1e-6);
+    (s / (1.0 - s)).ln()
+}
+
+/// `depth` (B x 1 x H x W) divided by each image's geometric mean, differentiated through,
+/// so that the result and every loss on it ignore the depth's overall scale. With learned
+/// poses the view synthesis sees this: depth and translation are only defined up to one
+/// factor, and without a fixed gauge they drifted together to the near end of the range
+/// (Wang et al., CVPR 2018, normalise by the mean for the same reason; the log mean is less
+/// swayed by sky at the far end). The raw depth's scale is left to the logit prior; metric
+/// scale comes from the camera height.
+pub fn unit_scale(depth: &Tensor) -> Tensor {
+    let b = depth.size()[0];
+    let log_mean = depth
+        .clamp_min(1e-6)
+        .log()
+        .view([b, -1])
+        .mean_dim(1, false, Kind::Float);
+    depth / log_mean.exp().view([b, 1, 1, 1])
 }
 
 fn noisy_flow(flow: &Tensor, sigma: f64) -> Tensor {
@@ -357,6 +403,15 @@ pub fn train(
         .iter()
         .map(|b| load_sequence(b, &cfg, DepthLabels::Never))
         .collect::<Result<_>>()?;
+    if opt.pose_source == PoseSource::Odometry {
+        if let Some((bag, _)) = bags.iter().zip(&seqs).find(|(_, s)| !s.has_poses()) {
+            anyhow::bail!(
+                "{}: frames without a camera pose on /tf; odometry poses need /tf for every \
+                 frame (train with --pose-source learned instead)",
+                bag.display()
+            );
+        }
+    }
     // (sequence, target, [source, source]) candidates.
     let k = cfg.horizon;
     let mut candidates = Vec::new();
