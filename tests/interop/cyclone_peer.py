@@ -222,6 +222,12 @@ def serve(args):
             w_bad.write(NotAnImage(height=7))
             time.sleep(0.05)
     msgs = read_bag(args.bag)
+    # Like a camera driver that was already running: one camera_info before the drive, so
+    # that the first frame does not race its own camera_info (separate DDS topics keep no
+    # order; under load the image and flow of frame 0 could arrive first and be dropped).
+    first_info = next(m for t, _, m in msgs if t == "/camera/camera_info")
+    w_info.write(to_dds("/camera/camera_info", first_info, 0))
+    time.sleep(0.3)
     image_ns = [int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
                 for t, _, m in msgs if t == "/camera/image_raw"]
     # A loop is the bag's length plus one frame period, so stamps stay evenly spaced.
