@@ -149,20 +149,38 @@ fn nan_and_inf_flow_is_repaired_and_counted() {
 }
 
 #[test]
-fn frames_before_camera_info_are_dropped() {
+fn frames_before_camera_info_are_held_briefly_then_dropped() {
+    use defnet::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
     let d = drive();
     let mut p = pipeline();
     let out = feed(&mut p, None, &d.frames[..5]);
     assert_eq!(total(&out), 0);
-    assert_eq!(p.diag.get(Reason::CameraInfoMissing), 5);
-    // A calibration of another size is refused too.
+    assert_eq!(p.diag.get(Reason::CameraInfoMissing), (5 - HELD) as u64);
+    // A calibration of another size is refused, for the held frames and for new ones.
     let mut wrong = d.info.clone();
     wrong.width *= 2;
-    p.handle(Input::CameraInfo(Box::new(wrong)), Instant::now());
+    let out = p.handle(Input::CameraInfo(Box::new(wrong)), Instant::now());
+    assert!(out.is_empty());
+    assert_eq!(p.diag.get(Reason::CameraInfoMismatch), HELD as u64);
     feed(&mut p, None, &d.frames[5..6]);
-    assert_eq!(p.diag.get(Reason::CameraInfoMismatch), 1);
+    assert_eq!(p.diag.get(Reason::CameraInfoMismatch), HELD as u64 + 1);
     let out = feed(&mut p, Some(&d.info), &d.frames[6..20]);
     assert_eq!(total(&out), clean_forecasts(14));
+    assert_eq!(p.diag.get(Reason::CameraInfoMissing), (5 - HELD) as u64);
+}
+
+#[test]
+fn a_camera_info_just_behind_the_first_frames_loses_nothing() {
+    use defnet::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
+    let d = drive();
+    let mut p = pipeline();
+    let mut n = total(&feed(&mut p, None, &d.frames[..HELD]));
+    n += p
+        .handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now())
+        .len();
+    n += total(&feed(&mut p, None, &d.frames[HELD..20]));
+    assert_eq!(p.diag.get(Reason::CameraInfoMissing), 0);
+    assert_eq!(n, clean_forecasts(20), "the held frames are in the window");
 }
 
 #[test]

@@ -49,6 +49,9 @@ pub struct FrontendOptions {
 const DT_HISTORY: usize = 15;
 /// Before dt is known, a jump back of more than this is a loop, not a late frame.
 const DEFAULT_JUMP_NS: i64 = 1_000_000_000;
+/// Frames held while no camera_info has arrived: a driver's first camera_info may reach us
+/// just after its first image and flow (DDS gives no order across topics).
+pub const FRAMES_AWAITING_INFO: usize = 2;
 
 /// The front end's state.
 #[derive(Debug)]
@@ -56,6 +59,8 @@ pub struct Frontend {
     opts: FrontendOptions,
     sync: InputSync,
     camera_info: Option<CameraInfo>,
+    /// Paired frames that came before any camera_info, oldest first.
+    awaiting_info: VecDeque<(Pair, Instant)>,
     last_stamp: Option<i64>,
     diffs: VecDeque<i64>,
 }
@@ -66,6 +71,7 @@ impl Frontend {
             sync: InputSync::new(opts.sync_tolerance_ns, opts.max_pending),
             opts,
             camera_info: None,
+            awaiting_info: VecDeque::new(),
             last_stamp: None,
             diffs: VecDeque::new(),
         }
@@ -76,8 +82,8 @@ impl Frontend {
         self.camera_info.as_ref()
     }
 
-    /// Takes a camera_info (the newest valid one wins).
-    pub fn camera_info_in(&mut self, info: CameraInfo, diag: &mut Diagnostics) {
+    /// Takes a camera_info (the newest valid one wins); returns the frames held for it.
+    pub fn camera_info_in(&mut self, info: CameraInfo, diag: &mut Diagnostics) -> Vec<Prepared> {
         let (fx, fy, _, _) = info.intrinsics();
         if info.width == 0 || info.height == 0 || !(fx > 0.0 && fy > 0.0) {
             diag.count(
@@ -87,9 +93,13 @@ impl Frontend {
                     info.width, info.height
                 ),
             );
-            return;
+            return Vec::new();
         }
         self.camera_info = Some(info);
+        std::mem::take(&mut self.awaiting_info)
+            .into_iter()
+            .filter_map(|(pair, received)| self.accept(pair, received, diag))
+            .collect()
     }
 
     /// Takes an image; returns a frame when it completes one.
@@ -130,18 +140,26 @@ impl Frontend {
         received: Instant,
         diag: &mut Diagnostics,
     ) -> Option<Prepared> {
+        let Some(info) = &self.camera_info else {
+            self.awaiting_info.push_back((pair, received));
+            while self.awaiting_info.len() > FRAMES_AWAITING_INFO {
+                if let Some((old, _)) = self.awaiting_info.pop_front() {
+                    diag.count(
+                        Reason::CameraInfoMissing,
+                        format!(
+                            "frame at {} ns dropped: no camera_info received yet",
+                            old.stamp_ns
+                        ),
+                    );
+                }
+            }
+            return None;
+        };
         let Pair {
             stamp_ns,
             image,
             flow,
         } = pair;
-        let Some(info) = &self.camera_info else {
-            diag.count(
-                Reason::CameraInfoMissing,
-                format!("frame at {stamp_ns} ns dropped: no camera_info received yet"),
-            );
-            return None;
-        };
         let what = |e: &ImageError| match e {
             ImageError::WrongEncoding { .. } | ImageError::UnknownEncoding(_) => {
                 Reason::WrongEncoding

@@ -140,24 +140,30 @@ impl Pipeline {
 
     /// Feeds one message; returns the forecasts it completes.
     pub fn handle(&mut self, input: Input, received: Instant) -> Vec<ForecastOutput> {
-        let frame = match input {
-            Input::CameraInfo(info) => {
-                self.front.camera_info_in(*info, &mut self.diag);
-                None
+        let frames = match input {
+            Input::CameraInfo(info) => self.front.camera_info_in(*info, &mut self.diag),
+            Input::Image(m) => self
+                .front
+                .image_in(m, received, &mut self.diag)
+                .into_iter()
+                .collect(),
+            Input::Flow(m) => self
+                .front
+                .flow_in(m, received, &mut self.diag)
+                .into_iter()
+                .collect(),
+        };
+        let mut out = Vec::new();
+        for frame in frames {
+            let done = self.back.process(&frame, true);
+            for (reason, detail) in done.dropped {
+                self.diag.count(reason, detail);
             }
-            Input::Image(m) => self.front.image_in(m, received, &mut self.diag),
-            Input::Flow(m) => self.front.flow_in(m, received, &mut self.diag),
-        };
-        let Some(frame) = frame else {
-            return Vec::new();
-        };
-        let done = self.back.process(&frame, true);
-        for (reason, detail) in done.dropped {
-            self.diag.count(reason, detail);
-        }
-        let out = done.outputs;
-        for _ in &out {
-            self.diag.forecast_out(received.elapsed().as_secs_f64());
+            for _ in &done.outputs {
+                self.diag
+                    .forecast_out(frame.received.elapsed().as_secs_f64());
+            }
+            out.extend(done.outputs);
         }
         out
     }

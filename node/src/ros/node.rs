@@ -179,7 +179,16 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                         }
                         // Lock order everywhere: front, then diag, then queue.
                         let mut front = lock(&shared.front);
-                        front.camera_info_in(msg, &mut lock(&shared.diag));
+                        let mut diag = lock(&shared.diag);
+                        let held = front.camera_info_in(msg, &mut diag);
+                        if !held.is_empty() {
+                            let mut queue = lock(&shared.queue);
+                            for f in held {
+                                queue.push(f, &mut diag);
+                            }
+                            drop((queue, diag));
+                            shared.ready.notify_one();
+                        }
                     }
                     Err(e) => lock(&shared.diag).count(
                         Reason::MalformedCdr,
