@@ -6,11 +6,21 @@ mod common;
 use common::defnet;
 use defnet::model::config::ModelConfig;
 use defnet::model::nets::{normalise, DeFNet, Oracle};
-use defnet::model::pose::{Pcab, PoseNet};
+use defnet::model::pose::{Pcab, PoseNet, PoseNetOptions};
 use defnet::model::train::{copy_matching, load_checkpoint, pose_widths, PoseSource};
 use defnet::synth::{write_sequence, SynthParams};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
+
+/// The tiny preset's pose net on image pairs only.
+fn pose_options(pcab: bool, translation_scale: f64) -> PoseNetOptions {
+    PoseNetOptions {
+        widths: pose_widths(defnet::model::config::Preset::Tiny),
+        pcab,
+        translation_scale,
+        flow: false,
+    }
+}
 
 #[test]
 fn pcab_reweights_whole_channels() {
@@ -39,19 +49,15 @@ fn pcab_reweights_whole_channels() {
 fn pose_net_starts_near_identity_and_learns_a_known_motion() {
     tch::manual_seed(12);
     let vs = nn::VarStore::new(Device::Cpu);
-    let net = PoseNet::new(
-        &vs.root(),
-        pose_widths(defnet::model::config::Preset::Tiny),
-        true,
-    );
+    let net = PoseNet::new(&vs.root(), pose_options(true, 0.01));
     let a = Tensor::rand([4, 3, 64, 128], (Kind::Float, Device::Cpu));
     let b = a.roll([3i64].as_slice(), [3i64].as_slice());
-    let v = net.forward_vec(&a, &b);
+    let v = net.forward_vec(&a, &b, None);
     assert_eq!(v.size(), [4, 6]);
     let m = v.abs().max().double_value(&[]);
     assert!(m < 0.05, "not small at init: {m}");
     // T is rigid: R^T R = I.
-    let t = net.forward(&a, &b);
+    let t = net.forward(&a, &b, None);
     let r = t.narrow(1, 0, 3).narrow(2, 0, 3);
     let err = (r.transpose(1, 2).matmul(&r) - Tensor::eye(3, (Kind::Float, Device::Cpu)))
         .abs()
@@ -61,20 +67,22 @@ fn pose_net_starts_near_identity_and_learns_a_known_motion() {
     // Gradients reach every parameter, PCAB included, and a target pose is fitted.
     let target = Tensor::from_slice(&[0.0f32, 0.01, 0.0, 0.0, 0.0, 0.5]).view([1, 6]);
     let mut opt = nn::Adam::default().build(&vs, 1e-3).unwrap();
-    let first = (net.forward_vec(&a, &b) - &target)
+    let first = (net.forward_vec(&a, &b, None) - &target)
         .abs()
         .mean(Kind::Float)
         .double_value(&[]);
     for _ in 0..60 {
-        let loss = (net.forward_vec(&a, &b) - &target).abs().mean(Kind::Float);
+        let loss = (net.forward_vec(&a, &b, None) - &target)
+            .abs()
+            .mean(Kind::Float);
         opt.backward_step(&loss);
     }
-    let last = (net.forward_vec(&a, &b) - &target)
+    let last = (net.forward_vec(&a, &b, None) - &target)
         .abs()
         .mean(Kind::Float)
         .double_value(&[]);
     assert!(last < first * 0.5, "{first} -> {last}");
-    let loss = net.forward_vec(&a, &b).square().sum(Kind::Float);
+    let loss = net.forward_vec(&a, &b, None).square().sum(Kind::Float);
     opt.zero_grad();
     loss.backward();
     for (name, v) in vs.variables() {
@@ -86,11 +94,7 @@ fn pose_net_starts_near_identity_and_learns_a_known_motion() {
     }
     let with: usize = vs.variables().len();
     let vs2 = nn::VarStore::new(Device::Cpu);
-    let _ = PoseNet::new(
-        &vs2.root(),
-        pose_widths(defnet::model::config::Preset::Tiny),
-        false,
-    );
+    let _ = PoseNet::new(&vs2.root(), pose_options(false, 0.01));
     assert_eq!(
         with - vs2.variables().len(),
         6,
@@ -112,7 +116,12 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
     let bag = dir.path().join("drive");
     write_sequence(&p, 5, &bag, || {}).unwrap();
     let models = dir.path().join("models");
-    for extra in [&[][..], &["--no-pcab", "--suffix", "_nopcab"][..]] {
+    // The default last: the checks below read its Oracle (each run writes `oracle.*`).
+    for extra in [
+        &["--no-pcab", "--suffix", "_nopcab"][..],
+        &["--no-pose-flow", "--suffix", "_noposeflow"][..],
+        &[][..],
+    ] {
         let out = defnet()
             .args(["train", "--data"])
             .arg(&bag)
@@ -146,6 +155,12 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         PoseSource::Learned,
         "inherited from the Oracle"
     );
+    assert!(
+        oracle.options.pose_flow,
+        "the pose net sees the flow by default"
+    );
+    let ablation = load_checkpoint(&models.join("defnet_k5_noposeflow.safetensors")).unwrap();
+    assert!(!ablation.options.pose_flow, "inherited from its Oracle");
     let log = std::fs::read_to_string(models.join("oracle.log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 2);
     // Evaluation scales learned-pose depth by the camera height in its metric table.
@@ -242,4 +257,22 @@ fn paper_preset_runs_end_to_end_and_starts_as_copy_last() {
         diff < 1e-4,
         "paper-preset DeFNet differs from Copy-Last by {diff}"
     );
+}
+
+#[test]
+fn pose_translation_scale_scales_only_the_translation() {
+    let a = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu));
+    let b = a.roll([2i64].as_slice(), [3i64].as_slice());
+    let out = |scale: f64| {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = PoseNet::new(&vs.root(), pose_options(true, scale));
+        net.forward_vec(&a, &b, None)
+    };
+    let (small, metric) = (out(0.01), out(1.0));
+    let rot = (small.narrow(1, 0, 3) - metric.narrow(1, 0, 3)).abs().max();
+    assert_eq!(rot.double_value(&[]), 0.0);
+    let ratio = metric.narrow(1, 3, 3) / small.narrow(1, 3, 3);
+    let err = (ratio - 100.0).abs().max().double_value(&[]);
+    assert!(err < 1e-2, "translation ratio off by {err}");
 }

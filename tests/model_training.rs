@@ -204,30 +204,51 @@ fn streaming_forecaster_equals_full_window_recompute() {
 fn shipped_weights_forecast_the_bundled_drive() {
     use defnet::model::data::{load_sequence, DepthLabels};
     use defnet::model::forecaster::{Forecaster, Precision};
-    let models = common::repo().join("models");
-    let mut f = Forecaster::load(&models, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
-    let seq = load_sequence(
-        &common::repo().join("bags/sample"),
-        &f.config,
-        DepthLabels::Never,
-    )
-    .unwrap();
-    let mut forecasts = 0;
-    for frame in &seq.frames[..16] {
-        for out in f.push(&frame.image, &frame.flow) {
-            let (lo, hi) = (
-                out.depth.min().double_value(&[]),
-                out.depth.max().double_value(&[]),
-            );
-            assert!(
-                lo >= 0.09 && hi <= 100.1 && lo < hi,
-                "k={}: depth range {lo}..{hi}",
-                out.k
-            );
-            forecasts += 1;
+    // The odometry set and the learned-pose set.
+    for models in [
+        common::repo().join("models"),
+        common::repo().join("models/learned"),
+    ] {
+        let mut f = Forecaster::load(&models, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
+        let seq = load_sequence(
+            &common::repo().join("bags/sample"),
+            &f.config,
+            DepthLabels::Never,
+        )
+        .unwrap();
+        let mut forecasts = 0;
+        for frame in &seq.frames[..16] {
+            for out in f.push(&frame.image, &frame.flow) {
+                let (lo, hi) = (
+                    out.depth.min().double_value(&[]),
+                    out.depth.max().double_value(&[]),
+                );
+                assert!(
+                    lo >= 0.09 && hi <= 100.1 && lo < hi,
+                    "{}, k={}: depth range {lo}..{hi}",
+                    models.display(),
+                    out.k
+                );
+                forecasts += 1;
+            }
         }
+        assert_eq!(forecasts, 2 * (16 - 9));
     }
-    assert_eq!(forecasts, 2 * (16 - 9));
+}
+
+#[test]
+fn shipped_learned_pose_net_follows_the_bundled_drives_odometry() {
+    let check = defnet::model::eval::pose_check(
+        &common::repo().join("bags/sample"),
+        &common::repo().join("models/learned/oracle.safetensors"),
+    )
+    .unwrap()
+    .expect("the bundled drive has /tf");
+    // Measured: cosine 0.997, spread 0.32 here (0.990 and 0.21 on the test split); the
+    // paper's image-only pose net spread 0.41 on the test split.
+    assert!(check.pairs > 40, "{check:?}");
+    assert!(check.direction_cos > 0.95, "{check:?}");
+    assert!(check.scale_spread < 0.35, "{check:?}");
 }
 
 #[test]
@@ -325,4 +346,71 @@ fn drives_without_odometry_train_with_learned_poses() {
         serde_json::from_str(&std::fs::read_to_string(models.join("oracle.json")).unwrap())
             .unwrap();
     assert_eq!(json["options"]["pose_source"], "learned", "{json}");
+}
+
+#[test]
+fn fine_tuning_starts_from_the_init_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full");
+    write_sequence(&TINY, 6, &full, || {}).unwrap();
+    let bag = dir.path().join("no_tf");
+    without(&full, &bag, &[topics::DEPTH_GT, topics::TF]);
+    let train = |data: &Path, out: &Path, extra: &[&str]| {
+        let o = defnet()
+            .args(["train", "--stage", "oracle", "--batch", "2", "--data"])
+            .arg(data)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let weights = |dir: &Path| -> std::collections::HashMap<String, Tensor> {
+        Tensor::read_safetensors(dir.join("oracle.safetensors"))
+            .unwrap()
+            .into_iter()
+            .collect()
+    };
+    // The odometry Oracle a user starts from (the shipped one, in life).
+    let base = dir.path().join("base");
+    let (ok, err) = train(&full, &base, &["--steps", "2", "--pose-source", "odometry"]);
+    assert!(ok, "{err}");
+    let init = base.join("oracle.safetensors");
+    let init_arg = init.to_str().unwrap();
+    let base_w = weights(&base);
+
+    // Fine-tuned on the drive without /tf, with learned poses, by a step too small to
+    // matter: the depth net is the initial one (a fresh one would differ by whole units),
+    // and the pose net is new.
+    let tuned = dir.path().join("tuned");
+    let (ok, err) = train(
+        &bag,
+        &tuned,
+        &["--steps", "1", "--lr", "1e-9", "--init", init_arg],
+    );
+    assert!(ok, "{err}");
+    let tuned_w = weights(&tuned);
+    for (name, t) in &base_w {
+        let d = (t - &tuned_w[name]).abs().max().double_value(&[]);
+        assert!(d < 1e-6, "{name} is not the initial weight: off by {d}");
+    }
+    assert!(tuned_w.keys().any(|n| n.starts_with("pose.")));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("oracle.json")).unwrap()).unwrap();
+    assert_eq!(json["options"]["pose_source"], "learned", "{json}");
+    assert_eq!(json["options"]["init"], init_arg, "{json}");
+    assert_eq!(json["options"]["lr"], 1e-9, "{json}");
+
+    // A missing init file is a clear error naming it.
+    let missing = dir.path().join("missing.safetensors");
+    let (ok, err) = train(
+        &bag,
+        &dir.path().join("bad"),
+        &["--steps", "1", "--init", missing.to_str().unwrap()],
+    );
+    assert!(!ok && err.contains("missing.safetensors"), "{err}");
 }

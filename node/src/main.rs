@@ -394,6 +394,10 @@ struct TrainArgs {
     minutes: Option<f64>,
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Adam's peak learning rate, cosine-decayed to a tenth (default: 5e-4 for the Oracle,
+    /// 1e-4 for the forecasters).
+    #[arg(long)]
+    lr: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Ablation: no flow branch.
@@ -419,6 +423,15 @@ struct TrainArgs {
     /// Oracle stage with learned poses: leave out the PCAB (the paper's ablation).
     #[arg(long)]
     no_pcab: bool,
+    /// Oracle stage: start from these weights instead of random ones (every variable whose
+    /// name and shape match), e.g. the shipped `models/oracle.safetensors`, to fine-tune on
+    /// drives of your own.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Oracle stage with learned poses: the pose net on the image pair only, as in the paper
+    /// (by default it also sees the optical flow between the two images).
+    #[arg(long)]
+    no_pose_flow: bool,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -433,8 +446,16 @@ struct TrainArgs {
 fn train(args: TrainArgs) -> Result<()> {
     use defnet::model::losses::LossWeights;
     use defnet::model::train::{self as tr, Stage, TrainOptions};
+    // The forecast stage takes the pose source of its Oracle.
+    let trains_oracle = args.stage != TrainStage::Forecast;
     let pose_source = match args.pose_source {
-        Some(p) => p,
+        Some(p) => {
+            if !trains_oracle {
+                tracing::warn!("--pose-source is ignored: the forecast stage takes the Oracle's");
+            }
+            p
+        }
+        None if !trains_oracle => tr::PoseSource::default(),
         None => {
             let bags = defnet::model::data::dataset_bags(&args.data, "train")?;
             let mut all = !bags.is_empty();
@@ -455,11 +476,19 @@ fn train(args: TrainArgs) -> Result<()> {
         o.steps = args.steps;
         o.minutes = args.minutes;
         o.batch = args.batch;
+        if let Some(lr) = args.lr {
+            o.lr = lr;
+        }
         o.seed = args.seed;
         o.use_flow = !args.no_flow;
         o.automask = !args.no_automask;
         o.flow_noise = args.flow_noise;
-        o.distill = args.distill;
+        if o.stage != Stage::Oracle {
+            o.distill = args.distill;
+        } else {
+            o.init = args.init.clone();
+            o.pose_flow = !args.no_pose_flow;
+        }
         o.preset = args.preset;
         o.pose_source = pose_source;
         o.pcab = !args.no_pcab;

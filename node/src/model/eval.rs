@@ -401,20 +401,12 @@ pub struct PoseCheck {
 /// [`PoseCheck`] of the pose net saved with a learned-pose Oracle, on the test split of
 /// `data`; `None` for odometry-trained Oracles or test drives without /tf.
 pub fn pose_check(data: &Path, oracle_path: &Path) -> Result<Option<PoseCheck>> {
-    use super::pose::PoseNet;
-    use super::train::pose_widths;
+    use super::train::{load_pose_net, pair_flow};
     let o = load_checkpoint(oracle_path)?;
     if o.options.pose_source != PoseSource::Learned {
         return Ok(None);
     }
-    let mut vs = nn::VarStore::new(tch::Device::Cpu);
-    let net = PoseNet::new(
-        &(vs.root() / "pose"),
-        pose_widths(o.config.preset),
-        o.options.pcab,
-    );
-    vs.load(oracle_path)
-        .with_context(|| format!("loading the pose net from {}", oracle_path.display()))?;
+    let net = load_pose_net(oracle_path, tch::Device::Cpu)?;
     let (mut cos, mut ratios) = (Vec::new(), Vec::new());
     for bag in dataset_bags(data, "test")? {
         let seq = load_sequence(&bag, &o.config, DepthLabels::Never)?;
@@ -427,7 +419,8 @@ pub fn pose_check(data: &Path, oracle_path: &Path) -> Result<Option<PoseCheck>> 
                     seq.frames[t - 1].image.unsqueeze(0),
                     seq.frames[t].image.unsqueeze(0),
                 );
-                let pred = net.forward(&src, &tgt).squeeze_dim(0);
+                let flow = pair_flow(&seq, t - 1, t).unsqueeze(0);
+                let pred = net.forward(&src, &tgt, Some(&flow)).squeeze_dim(0);
                 let tr = |m: &Tensor| {
                     Vec::<f32>::try_from(&m.narrow(0, 0, 3).select(1, 3).contiguous())
                         .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))

@@ -1,6 +1,7 @@
 //! The paper's pose network: a ResNet-18-style encoder on an image pair (6 channels), the
 //! pose channel-attention block (PCAB), and two fully connected layers to a 6-DoF pose
-//! (axis-angle, translation), scaled small at the start as in monodepth2.
+//! (axis-angle, translation). With the optical flow between the two images as a third input
+//! (our addition), it perceives how far the camera moved, not only the direction.
 
 use super::losses::transform_from_vec;
 use super::nets::{conv, normalise};
@@ -105,13 +106,35 @@ pub struct PoseNet {
     pcab: Option<Pcab>,
     fc1: nn::Linear,
     fc2: nn::Linear,
+    translation_scale: f64,
+    flow: bool,
 }
 
+/// The shape of a [`PoseNet`].
+#[derive(Debug, Clone, Copy)]
+pub struct PoseNetOptions {
+    /// The four ResNet-18 stages (two basic blocks each).
+    pub widths: [i64; 4],
+    /// Off: the paper's no-PCAB ablation.
+    pub pcab: bool,
+    /// Factor on the translation output: the depth's units per unit of the last layer.
+    pub translation_scale: f64,
+    /// The optical flow between the two images is a third input (2 more channels).
+    pub flow: bool,
+}
+
+/// Flow input divided by this (pixels), so that it enters at about the images' scale.
+const FLOW_INPUT_SCALE: f64 = 10.0;
+
 impl PoseNet {
-    /// `widths`: the four ResNet-18 stages (two basic blocks each); `pcab` off for the
-    /// ablation.
-    pub fn new(p: &nn::Path, widths: [i64; 4], pcab: bool) -> Self {
-        let stem = conv(p / "stem", 6, widths[0], 7, 2);
+    pub fn new(p: &nn::Path, o: PoseNetOptions) -> Self {
+        let PoseNetOptions {
+            widths,
+            pcab,
+            translation_scale,
+            flow,
+        } = o;
+        let stem = conv(p / "stem", if flow { 8 } else { 6 }, widths[0], 7, 2);
         let mut blocks = Vec::new();
         let mut cin = widths[0];
         for (s, &w) in widths.iter().enumerate() {
@@ -143,13 +166,29 @@ impl PoseNet {
                     bias: true,
                 },
             ),
+            translation_scale,
+            flow,
         }
     }
 
+    /// Whether [`forward_vec`](Self::forward_vec) uses its flow argument.
+    pub fn uses_flow(&self) -> bool {
+        self.flow
+    }
+
     /// Pose 6-vectors (axis-angle, translation in the depth's units) of the motion from
-    /// `target` to `source` (B x 3 x H x W each, values in [0, 1]).
-    pub fn forward_vec(&self, source: &Tensor, target: &Tensor) -> Tensor {
-        let x = Tensor::cat(&[normalise(source), normalise(target)], 1);
+    /// `target` to `source` (B x 3 x H x W each, values in [0, 1]). `flow` (B x 2 x H x W,
+    /// pixels): the optical flow from `source` to `target`, used when the net was built with
+    /// `flow` (zeros if `None` then).
+    pub fn forward_vec(&self, source: &Tensor, target: &Tensor, flow: Option<&Tensor>) -> Tensor {
+        let mut inputs = vec![normalise(source), normalise(target)];
+        if self.flow {
+            inputs.push(match flow {
+                Some(f) => f / FLOW_INPUT_SCALE,
+                None => source.narrow(1, 0, 2).zeros_like(),
+            });
+        }
+        let x = Tensor::cat(&inputs, 1);
         let mut h = self
             .stem_norm
             .forward(&self.stem.forward(&x))
@@ -162,12 +201,24 @@ impl PoseNet {
             h = p.forward(&h);
         }
         let pooled = h.mean_dim([2i64, 3].as_slice(), false, h.kind());
-        // Small at the start: the first warps are near identity (monodepth2's 0.01).
-        self.fc2.forward(&self.fc1.forward(&pooled).relu()) * 0.01
+        let v = self.fc2.forward(&self.fc1.forward(&pooled).relu());
+        // Rotation small at the start (monodepth2's 0.01: a few hundredths of a radian per
+        // frame); the translation's factor suits the depth's units (see `translation_scale`).
+        let scale = Tensor::from_slice(&[
+            0.01,
+            0.01,
+            0.01,
+            self.translation_scale,
+            self.translation_scale,
+            self.translation_scale,
+        ])
+        .to_kind(v.kind())
+        .to_device(v.device());
+        v * scale
     }
 
     /// `T_source_target` (B x 4 x 4): maps target-camera points into the source camera.
-    pub fn forward(&self, source: &Tensor, target: &Tensor) -> Tensor {
-        transform_from_vec(&self.forward_vec(source, target))
+    pub fn forward(&self, source: &Tensor, target: &Tensor, flow: Option<&Tensor>) -> Tensor {
+        transform_from_vec(&self.forward_vec(source, target, flow))
     }
 }

@@ -6,7 +6,7 @@ use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
 use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
-use super::pose::PoseNet;
+use super::pose::{PoseNet, PoseNetOptions};
 use anyhow::{Context, Result};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -55,6 +55,15 @@ fn yes() -> bool {
     true
 }
 
+fn monodepth2_translation_scale() -> f64 {
+    0.01
+}
+
+/// Default of [`TrainOptions::pose_translation_scale`]: a driving camera moves about a metre
+/// per frame, a fraction of the depth's geometric mean that [`unit_scale`] divides by, so an
+/// output of order one covers it (monodepth2's 0.01 would need outputs of tens).
+pub const DEFAULT_POSE_TRANSLATION_SCALE: f64 = 1.0;
+
 /// Training options; defaults are what the shipped weights used.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
@@ -94,6 +103,19 @@ pub struct TrainOptions {
     /// free), dragged the whole depth there.
     #[serde(default)]
     pub prior_depth: Option<f64>,
+    /// Oracle stage: start from the weights in this file (every variable whose name and shape
+    /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
+    /// fine-tune the shipped Oracle on drives of your own.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+    /// Learned poses: the factor on the pose net's translation output (depth units per unit
+    /// of its last layer). Files from before it existed used monodepth2's 0.01.
+    #[serde(default = "monodepth2_translation_scale")]
+    pub pose_translation_scale: f64,
+    /// Learned poses: the pose net also sees the optical flow between its two images (the
+    /// flow the node consumes anyway). Files from before it existed had no flow input.
+    #[serde(default)]
+    pub pose_flow: bool,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -127,6 +149,9 @@ impl TrainOptions {
             pose_source: PoseSource::Odometry,
             pcab: true,
             prior_depth: Some(DEFAULT_PRIOR_DEPTH),
+            init: None,
+            pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
+            pose_flow: true,
             resume: false,
         }
     }
@@ -209,11 +234,29 @@ fn view_synthesis_loss(
     let (poses, pc) = match pose {
         None => (odometry(), None),
         Some((net, trains)) => {
-            let p: Vec<Tensor> = if trains {
-                sources.iter().map(|s| net.forward(s, &target)).collect()
-            } else {
-                tch::no_grad(|| sources.iter().map(|s| net.forward(s, &target)).collect())
+            let flows: Vec<Option<Tensor>> = (0..2)
+                .map(|i| {
+                    net.uses_flow().then(|| {
+                        stack(
+                            &batch
+                                .iter()
+                                .map(|(s, t, src)| pair_flow(&seqs[*s], src[i], *t))
+                                .collect::<Vec<_>>()
+                                .iter()
+                                .collect::<Vec<_>>(),
+                            device,
+                        )
+                    })
+                })
+                .collect();
+            let run = || -> Vec<Tensor> {
+                sources
+                    .iter()
+                    .zip(&flows)
+                    .map(|(s, f)| net.forward(s, &target, f.as_ref()))
+                    .collect()
             };
+            let p: Vec<Tensor> = if trains { run() } else { tch::no_grad(run) };
             let pc = trains.then(|| pose_consistency(&p[0], &p[1]));
             (p, pc)
         }
@@ -262,6 +305,19 @@ fn view_synthesis_loss(
     )
 }
 
+/// The optical flow from frame `source` to its neighbour `target` of `seq`, pixels: frame
+/// t's flow runs from t-1 to t on t-1's grid, so for the source t+1 the negated flow of t+1
+/// stands in (on t's grid: near enough for the pose net's input). Zeros for other pairs.
+pub fn pair_flow(seq: &Sequence, source: usize, target: usize) -> Tensor {
+    if source + 1 == target {
+        seq.frames[target].flow.shallow_clone()
+    } else if source == target + 1 {
+        -&seq.frames[source].flow
+    } else {
+        seq.frames[target].flow.zeros_like()
+    }
+}
+
 /// The disparity logit whose depth is `depth` metres (inverse of `logit_to_depth`).
 pub fn depth_to_logit(depth: f64, min_depth: f64, max_depth: f64) -> f64 {
     let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
@@ -295,11 +351,17 @@ fn noisy_flow(flow: &Tensor, sigma: f64) -> Tensor {
 
 /// Copies the variables of `src` whose names exist in `dst`; returns how many.
 pub fn copy_matching(dst: &nn::VarStore, src: &nn::VarStore) -> usize {
-    let src_vars = src.variables();
+    copy_named(dst, src.variables())
+}
+
+/// Copies each named tensor of `src` onto the variable of `dst` with that name and shape;
+/// returns how many.
+fn copy_named(dst: &nn::VarStore, src: impl IntoIterator<Item = (String, Tensor)>) -> usize {
+    let src: std::collections::HashMap<String, Tensor> = src.into_iter().collect();
     let mut n = 0;
     tch::no_grad(|| {
         for (name, mut v) in dst.variables() {
-            if let Some(s) = src_vars.get(&name) {
+            if let Some(s) = src.get(&name) {
                 if s.size() == v.size() {
                     v.copy_(s);
                     n += 1;
@@ -323,6 +385,31 @@ pub fn load_oracle_on(
         .with_context(|| format!("loading {}", path.display()))?;
     vs.freeze();
     Ok((vs, oracle, cfg))
+}
+
+/// The pose net that `opt` trains for `preset`.
+pub fn pose_net_options(opt: &TrainOptions, preset: Preset) -> PoseNetOptions {
+    PoseNetOptions {
+        widths: pose_widths(preset),
+        pcab: opt.pcab,
+        translation_scale: opt.pose_translation_scale,
+        flow: opt.pose_flow,
+    }
+}
+
+/// Loads the pose net saved with a learned-pose Oracle at `path` onto `device`, frozen.
+pub fn load_pose_net(path: &Path, device: tch::Device) -> Result<PoseNet> {
+    let c = load_checkpoint(path)?;
+    // The variables outlive their store: tensors are reference counted.
+    let mut vs = nn::VarStore::new(device);
+    let net = PoseNet::new(
+        &(vs.root() / "pose"),
+        pose_net_options(&c.options, c.config.preset),
+    );
+    vs.load(path)
+        .with_context(|| format!("loading the pose net from {}", path.display()))?;
+    vs.freeze();
+    Ok(net)
 }
 
 /// [`load_oracle_on`] the CPU.
@@ -374,22 +461,17 @@ pub fn train(
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
                 &(oracle_vs.root() / "pose"),
-                pose_widths(opt.preset),
-                opt.pcab,
+                pose_net_options(&opt, opt.preset),
             )
         }),
         Stage::Forecast { oracle: path, .. } => {
             let o = load_checkpoint(path)?.options;
             opt.pose_source = o.pose_source;
             opt.pcab = o.pcab;
+            opt.pose_flow = o.pose_flow;
+            opt.pose_translation_scale = o.pose_translation_scale;
             if o.pose_source == PoseSource::Learned {
-                // The variables outlive their store: tensors are reference counted.
-                let mut pvs = nn::VarStore::new(device);
-                let net = PoseNet::new(&(pvs.root() / "pose"), pose_widths(cfg.preset), o.pcab);
-                pvs.load(path)
-                    .with_context(|| format!("loading the pose net from {}", path.display()))?;
-                pvs.freeze();
-                Some(net)
+                Some(load_pose_net(path, device)?)
             } else {
                 None
             }
@@ -397,6 +479,17 @@ pub fn train(
     };
     let opt = &opt;
     let pose_trains = opt.stage == Stage::Oracle;
+    if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
+        let tensors = Tensor::read_safetensors(init)
+            .with_context(|| format!("reading the initial weights {}", init.display()))?;
+        let copied = copy_named(&oracle_vs, tensors);
+        anyhow::ensure!(
+            copied > 0,
+            "{}: no variable matches this preset's Oracle",
+            init.display()
+        );
+        tracing::info!(copied, of = oracle_vs.len(), init = %init.display(), "initial weights");
+    }
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
     let seqs: Vec<Sequence> = bags
@@ -412,6 +505,7 @@ pub fn train(
             );
         }
     }
+
     // (sequence, target, [source, source]) candidates.
     let k = cfg.horizon;
     let mut candidates = Vec::new();
