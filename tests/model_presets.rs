@@ -119,7 +119,13 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
     // The default last: the checks below read its Oracle (each run writes `oracle.*`).
     for extra in [
         &["--no-pcab", "--suffix", "_nopcab"][..],
-        &["--no-pose-flow", "--suffix", "_noposeflow"][..],
+        &[
+            "--no-pose-flow",
+            "--pose-translation-scale",
+            "0.01",
+            "--suffix",
+            "_noposeflow",
+        ][..],
         &[][..],
     ] {
         let out = defnet()
@@ -161,6 +167,8 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
     );
     let ablation = load_checkpoint(&models.join("defnet_k5_noposeflow.safetensors")).unwrap();
     assert!(!ablation.options.pose_flow, "inherited from its Oracle");
+    assert_eq!(ablation.options.pose_translation_scale, 0.01);
+    assert_eq!(oracle.options.pose_translation_scale, 1.0);
     let log = std::fs::read_to_string(models.join("oracle.log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 2);
     // Evaluation scales learned-pose depth by the camera height in its metric table.

@@ -432,6 +432,10 @@ struct TrainArgs {
     /// (by default it also sees the optical flow between the two images).
     #[arg(long)]
     no_pose_flow: bool,
+    /// Oracle stage with learned poses: the factor on the pose net's translation output
+    /// (monodepth2: 0.01).
+    #[arg(long, default_value_t = defnet::model::train::DEFAULT_POSE_TRANSLATION_SCALE)]
+    pose_translation_scale: f64,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -488,6 +492,7 @@ fn train(args: TrainArgs) -> Result<()> {
         } else {
             o.init = args.init.clone();
             o.pose_flow = !args.no_pose_flow;
+            o.pose_translation_scale = args.pose_translation_scale;
         }
         o.preset = args.preset;
         o.pose_source = pose_source;
