@@ -307,68 +307,63 @@ fn unit_scale_removes_the_scale_of_each_image() {
     assert!(s.grad().abs().double_value(&[0]) < 1e-3, "{:?}", s.grad());
 }
 
+/// A drive with /tf (`full`) and the same drive without /tf and depth (`no_tf`), in `dir`.
+fn drive_with_and_without_tf(dir: &Path, seed: u64) -> (std::path::PathBuf, std::path::PathBuf) {
+    let full = dir.join("full");
+    write_sequence(&TINY, seed, &full, || {}).unwrap();
+    let bag = dir.join("no_tf");
+    without(&full, &bag, &[topics::DEPTH_GT, topics::TF]);
+    (full, bag)
+}
+
+/// `defnet train --stage oracle --batch 2` on `data` into `out`: (succeeded, stderr).
+fn train_oracle(data: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
+    let o = defnet()
+        .args(["train", "--stage", "oracle", "--batch", "2", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The JSON saved beside the Oracle in `dir`.
+fn oracle_json(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("oracle.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn drives_without_odometry_train_with_learned_poses() {
     let dir = tempfile::tempdir().unwrap();
-    let full = dir.path().join("full");
-    write_sequence(&TINY, 5, &full, || {}).unwrap();
-    let bag = dir.path().join("no_tf");
-    without(&full, &bag, &[topics::DEPTH_GT, topics::TF]);
-    let train = |extra: &[&str], out: &Path| {
-        defnet()
-            .args([
-                "train", "--stage", "oracle", "--steps", "2", "--batch", "2", "--data",
-            ])
-            .arg(&bag)
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let (_, bag) = drive_with_and_without_tf(dir.path(), 5);
     // Odometry asked for explicitly: a clear error naming the bag and the way out.
-    let out = train(&["--pose-source", "odometry"], &dir.path().join("odo"));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("odo"),
+        &["--steps", "2", "--pose-source", "odometry"],
+    );
+    assert!(!ok);
     assert!(
         err.contains("no_tf") && err.contains("--pose-source learned"),
         "{err}"
     );
     // By default the missing /tf selects the learned pose net.
     let models = dir.path().join("auto");
-    let out = train(&[], &models);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(models.join("oracle.json")).unwrap())
-            .unwrap();
+    let (ok, err) = train_oracle(&bag, &models, &["--steps", "2"]);
+    assert!(ok, "{err}");
+    let json = oracle_json(&models);
     assert_eq!(json["options"]["pose_source"], "learned", "{json}");
 }
 
 #[test]
 fn fine_tuning_starts_from_the_init_weights() {
     let dir = tempfile::tempdir().unwrap();
-    let full = dir.path().join("full");
-    write_sequence(&TINY, 6, &full, || {}).unwrap();
-    let bag = dir.path().join("no_tf");
-    without(&full, &bag, &[topics::DEPTH_GT, topics::TF]);
-    let train = |data: &Path, out: &Path, extra: &[&str]| {
-        let o = defnet()
-            .args(["train", "--stage", "oracle", "--batch", "2", "--data"])
-            .arg(data)
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .output()
-            .unwrap();
-        (
-            o.status.success(),
-            String::from_utf8_lossy(&o.stderr).into_owned(),
-        )
-    };
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 6);
     let weights = |dir: &Path| -> std::collections::HashMap<String, Tensor> {
         Tensor::read_safetensors(dir.join("oracle.safetensors"))
             .unwrap()
@@ -377,7 +372,7 @@ fn fine_tuning_starts_from_the_init_weights() {
     };
     // The odometry Oracle a user starts from (the shipped one, in life).
     let base = dir.path().join("base");
-    let (ok, err) = train(&full, &base, &["--steps", "2", "--pose-source", "odometry"]);
+    let (ok, err) = train_oracle(&full, &base, &["--steps", "2", "--pose-source", "odometry"]);
     assert!(ok, "{err}");
     let init = base.join("oracle.safetensors");
     let init_arg = init.to_str().unwrap();
@@ -387,7 +382,7 @@ fn fine_tuning_starts_from_the_init_weights() {
     // matter: the depth net is the initial one (a fresh one would differ by whole units),
     // and the pose net is new.
     let tuned = dir.path().join("tuned");
-    let (ok, err) = train(
+    let (ok, err) = train_oracle(
         &bag,
         &tuned,
         &["--steps", "1", "--lr", "1e-9", "--init", init_arg],
@@ -399,15 +394,14 @@ fn fine_tuning_starts_from_the_init_weights() {
         assert!(d < 1e-6, "{name} is not the initial weight: off by {d}");
     }
     assert!(tuned_w.keys().any(|n| n.starts_with("pose.")));
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(tuned.join("oracle.json")).unwrap()).unwrap();
+    let json = oracle_json(&tuned);
     assert_eq!(json["options"]["pose_source"], "learned", "{json}");
     assert_eq!(json["options"]["init"], init_arg, "{json}");
     assert_eq!(json["options"]["lr"], 1e-9, "{json}");
 
     // A missing init file is a clear error naming it.
     let missing = dir.path().join("missing.safetensors");
-    let (ok, err) = train(
+    let (ok, err) = train_oracle(
         &bag,
         &dir.path().join("bad"),
         &["--steps", "1", "--init", missing.to_str().unwrap()],
