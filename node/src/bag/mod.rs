@@ -15,7 +15,10 @@ mod writer;
 pub use error::BagError;
 pub use info::BagInfo;
 pub use qos::QosProfile;
-pub use reader::{BagMessage, BagReader, ChannelInfo, MessageFilter, Messages};
+pub use reader::{
+    BagMessage, BagReader, ChannelInfo, MessageFilter, Messages, ReaderLimits,
+    DEFAULT_MAX_CHUNK_BYTES,
+};
 pub use writer::{BagWriter, BagWriterOptions, Compression, TopicId, WriteSummary};
 
 /// Profile of rosbag2 MCAP files.

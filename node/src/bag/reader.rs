@@ -1,10 +1,13 @@
 //! Streaming, validating reader of MCAP bags (a file, or a rosbag2 bag folder).
 //!
 //! The file is read front to back with the mcap crate's sans-io linear reader; chunks are
-//! decompressed and CRC-checked here one at a time, so memory stays bounded by the chunk size
-//! (plus chunks whose time ranges overlap). Messages come out in log-time order as long as
+//! decompressed and CRC-checked here one at a time, so memory stays bounded by the chunk size.
+//! A chunk may decompress to at most [`ReaderLimits::max_chunk_bytes`] (declared or actual:
+//! a zstd bomb is an error, not an allocation), and messages held back for ordering are
+//! released once they exceed that budget too. Messages come out in log-time order as long as
 //! chunks start in non-decreasing time order (rosbag2 and this project write them so); for other
 //! files they come out in file order and [`Messages::out_of_order`] counts the inversions.
+//! Messages outside chunks stream: each is yielded once a later one is read (or at the end).
 //!
 //! Damage (truncation, a flipped bit caught by a CRC or by record parsing) ends the stream with
 //! one [`BagError::Corrupt`] naming the file, after every message before the damage.
@@ -24,6 +27,29 @@ use std::sync::Arc;
 /// Largest read handed to the MCAP reader at once; a bogus record length cannot make us
 /// allocate more than the file holds.
 const READ_BLOCK: usize = 4 << 20;
+
+/// Record header and chunk fields on top of the chunk cap, bytes.
+const RECORD_SLACK: u64 = 1 << 20;
+
+/// Default of [`ReaderLimits::max_chunk_bytes`]: 256 MiB.
+pub const DEFAULT_MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// Resource limits of the reader against damaged or hostile bags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReaderLimits {
+    /// Largest decompressed chunk (and largest record), bytes. A chunk that declares more, or
+    /// decompresses to more than it declares, ends the stream with [`BagError::Corrupt`]; it
+    /// is also the budget of messages buffered for log-time ordering.
+    pub max_chunk_bytes: u64,
+}
+
+impl Default for ReaderLimits {
+    fn default() -> Self {
+        ReaderLimits {
+            max_chunk_bytes: DEFAULT_MAX_CHUNK_BYTES,
+        }
+    }
+}
 
 /// A channel (topic) of a bag with its schema.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,6 +150,7 @@ pub struct BagReader {
     path: PathBuf,
     files: Vec<PathBuf>,
     metadata: Option<MetadataFile>,
+    limits: ReaderLimits,
 }
 
 impl BagReader {
@@ -137,6 +164,7 @@ impl BagReader {
                 files: vec![path.clone()],
                 path,
                 metadata: None,
+                limits: ReaderLimits::default(),
             });
         }
         let yaml_path = path.join("metadata.yaml");
@@ -191,6 +219,7 @@ impl BagReader {
                 path,
                 files,
                 metadata: Some(metadata),
+                limits: ReaderLimits::default(),
             });
         }
         let mut files: Vec<PathBuf> = std::fs::read_dir(&path)
@@ -209,7 +238,19 @@ impl BagReader {
             path,
             files,
             metadata: None,
+            limits: ReaderLimits::default(),
         })
+    }
+
+    /// The same bag read under `limits` (the default is [`ReaderLimits::default`]).
+    pub fn with_limits(mut self, limits: ReaderLimits) -> Self {
+        self.limits = limits;
+        self
+    }
+
+    /// The limits messages are read under.
+    pub fn limits(&self) -> ReaderLimits {
+        self.limits
     }
 
     /// The path given to [`BagReader::open`].
@@ -234,6 +275,7 @@ impl BagReader {
             next_file: 0,
             current: None,
             filter,
+            limits: self.limits,
             out_of_order: 0,
             failed: false,
         }
@@ -246,6 +288,7 @@ pub struct Messages {
     next_file: usize,
     current: Option<FileMessages>,
     filter: MessageFilter,
+    limits: ReaderLimits,
     out_of_order: u64,
     failed: bool,
 }
@@ -254,6 +297,19 @@ impl Messages {
     /// Messages yielded with a log time earlier than a message before them.
     pub fn out_of_order(&self) -> u64 {
         self.out_of_order + self.current.as_ref().map_or(0, |c| c.out_of_order)
+    }
+
+    /// Messages read from the file but not yet yielded (held for log-time ordering), and
+    /// their payload bytes.
+    pub fn buffered(&self) -> (usize, u64) {
+        self.current
+            .as_ref()
+            .map_or((0, 0), |c| (c.pending.len(), c.pending_bytes))
+    }
+
+    /// Bytes read from the current file so far.
+    pub fn bytes_read(&self) -> u64 {
+        self.current.as_ref().map_or(0, |c| c.fed)
     }
 }
 
@@ -268,7 +324,7 @@ impl Iterator for Messages {
             if self.current.is_none() {
                 let path = self.files.get(self.next_file)?.clone();
                 self.next_file += 1;
-                match FileMessages::open(&path) {
+                match FileMessages::open(&path, self.limits) {
                     Ok(f) => self.current = Some(f),
                     Err(e) => {
                         self.failed = true;
@@ -320,7 +376,12 @@ struct FileMessages {
     schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
     channels: HashMap<u16, Arc<ChannelInfo>>,
     pending: BinaryHeap<Reverse<Pending>>,
+    /// Payload bytes in `pending`.
+    pending_bytes: u64,
     arrivals: u64,
+    limits: ReaderLimits,
+    /// Records are being read from inside a chunk (not from the data section itself).
+    in_chunk: bool,
     /// Buffered messages earlier than this log time can be yielded.
     watermark: u64,
     draining: bool,
@@ -330,14 +391,17 @@ struct FileMessages {
 }
 
 impl FileMessages {
-    fn open(path: &Path) -> Result<Self, BagError> {
+    fn open(path: &Path, limits: ReaderLimits) -> Result<Self, BagError> {
         let file = File::open(path).map_err(|e| BagError::io(path, e))?;
         let size = file.metadata().map_err(|e| BagError::io(path, e))?.len();
+        // No record can be longer than the file, nor (compressed chunks included) than the
+        // chunk cap: the reader buffers whole records.
+        let record_limit = size.min(limits.max_chunk_bytes.saturating_add(RECORD_SLACK));
         let options = LinearReaderOptions::default()
             .with_emit_chunks(true)
             .with_validate_data_section_crc(true)
             .with_validate_summary_section_crc(true)
-            .with_record_length_limit(size as usize);
+            .with_record_length_limit(usize::try_from(record_limit).unwrap_or(usize::MAX));
         Ok(FileMessages {
             path: path.into(),
             file,
@@ -347,7 +411,10 @@ impl FileMessages {
             schemas: HashMap::new(),
             channels: HashMap::new(),
             pending: BinaryHeap::new(),
+            pending_bytes: 0,
             arrivals: 0,
+            limits,
+            in_chunk: false,
             watermark: 0,
             draining: false,
             error: None,
@@ -367,13 +434,19 @@ impl FileMessages {
 
     fn pop_ready(&mut self) -> Option<BagMessage> {
         let ready = match self.pending.peek() {
-            Some(Reverse(p)) => self.draining || p.0 < self.watermark,
+            // Over budget (chunks whose time ranges all overlap), the earliest goes anyway.
+            Some(Reverse(p)) => {
+                self.draining
+                    || p.0 < self.watermark
+                    || self.pending_bytes > self.limits.max_chunk_bytes
+            }
             None => false,
         };
         if !ready {
             return None;
         }
         let Reverse(Pending(t, _, msg)) = self.pending.pop()?;
+        self.pending_bytes = self.pending_bytes.saturating_sub(msg.data.len() as u64);
         if t < self.last_yielded {
             self.out_of_order += 1;
         }
@@ -402,6 +475,12 @@ impl FileMessages {
             None => {
                 self.draining = true;
                 return Ok(());
+            }
+            Some(Err(mcap::McapError::RecordTooLarge { opcode, len })) => {
+                return Err(self.corrupt(format!(
+                    "record (opcode {opcode:02x}) of {len} bytes is over the limit of {} bytes (max_chunk_bytes)",
+                    self.limits.max_chunk_bytes
+                )))
             }
             Some(Err(e)) => return Err(self.corrupt(e)),
             Some(Ok(event)) => event,
@@ -433,7 +512,11 @@ impl FileMessages {
                     return Err(self.corrupt("chunk ends before it starts"));
                 }
                 let body = self.decompress(&header, &data)?;
-                self.handle_chunk_body(&body, filter)
+                drop(data);
+                self.in_chunk = true;
+                let r = self.handle_chunk_body(&body, filter);
+                self.in_chunk = false;
+                r
             }
             Record::Schema { header, data } => {
                 let schema = mcap::Schema {
@@ -481,6 +564,11 @@ impl FileMessages {
                             header.channel_id
                         ))
                     })?;
+                if !self.in_chunk {
+                    // Outside chunks there is no time range to wait for: file order rules,
+                    // and everything earlier than this message is ready.
+                    self.watermark = self.watermark.max(header.log_time);
+                }
                 if filter.time_ok(header.log_time) && filter.topic_ok(&channel.topic) {
                     let msg = BagMessage {
                         channel,
@@ -490,6 +578,7 @@ impl FileMessages {
                         data: data.into_owned(),
                         file: self.path.clone(),
                     };
+                    self.pending_bytes += msg.data.len() as u64;
                     self.pending
                         .push(Reverse(Pending(header.log_time, self.arrivals, msg)));
                     self.arrivals += 1;
@@ -505,14 +594,21 @@ impl FileMessages {
         header: &mcap::records::ChunkHeader,
         data: &[u8],
     ) -> Result<Vec<u8>, BagError> {
+        let cap = self.limits.max_chunk_bytes;
+        if header.uncompressed_size > cap {
+            return Err(self.corrupt(format!(
+                "chunk declares {} bytes uncompressed, over the limit of {cap} bytes (max_chunk_bytes)",
+                header.uncompressed_size
+            )));
+        }
         let size = usize::try_from(header.uncompressed_size).map_err(|_| {
             self.corrupt(format!(
                 "implausible chunk size {}",
                 header.uncompressed_size
             ))
         })?;
-        // Streaming decoders bounded by the declared size: a corrupt size field cannot make us
-        // allocate more than the data really decompresses to.
+        // Streaming decoders bounded by the declared size (itself within the cap): data that
+        // decompresses to more than it declares stops one byte past the declaration.
         let mut body = Vec::with_capacity(size.min(64 << 20));
         let limit = size as u64 + 1;
         match header.compression.as_str() {
@@ -529,6 +625,11 @@ impl FileMessages {
             }
             other => return Err(self.corrupt(format!("unsupported chunk compression {other:?}"))),
         };
+        if body.len() > size {
+            return Err(self.corrupt(format!(
+                "chunk decompresses to more than the {size} bytes its header declares"
+            )));
+        }
         if body.len() != size {
             return Err(self.corrupt(format!(
                 "chunk decompressed to {} bytes, header says {size}",

@@ -1,0 +1,239 @@
+//! Hostile and broken inputs that must cost bounded memory and time and end in an error, never
+//! a panic or a silent "all clear": zstd bombs, unchunked bags, extreme stamps, bounded
+//! mutation fuzzing of every decoder (CDR, bags, params). Each fuzz target prints how many
+//! inputs it tried (`cargo test --test reliability -- --nocapture`).
+
+mod common;
+
+use common::{defnet, repo};
+use defnet::bag::{BagError, BagReader, MessageFilter, ReaderLimits};
+use std::io::Read;
+use std::path::Path;
+
+// ---------------------------------------------------------------------------------------------
+// Hand-written MCAP files.
+
+fn record(op: u8, body: &[u8]) -> Vec<u8> {
+    let mut r = vec![op];
+    r.extend_from_slice(&(body.len() as u64).to_le_bytes());
+    r.extend_from_slice(body);
+    r
+}
+
+fn string(s: &str) -> Vec<u8> {
+    let mut v = (s.len() as u32).to_le_bytes().to_vec();
+    v.extend_from_slice(s.as_bytes());
+    v
+}
+
+/// An MCAP file with one chunk of `compressed` bytes (zstd) that declares `declared` bytes
+/// uncompressed, and no summary.
+fn one_chunk_mcap(declared: u64, compressed: &[u8]) -> Vec<u8> {
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    let mut f = MAGIC.to_vec();
+    let mut header = string("ros2");
+    header.extend(string("reliability test"));
+    f.extend(record(0x01, &header));
+    let mut chunk = Vec::new();
+    chunk.extend_from_slice(&0u64.to_le_bytes()); // message_start_time
+    chunk.extend_from_slice(&0u64.to_le_bytes()); // message_end_time
+    chunk.extend_from_slice(&declared.to_le_bytes()); // uncompressed_size
+    chunk.extend_from_slice(&0u32.to_le_bytes()); // uncompressed_crc: not given
+    chunk.extend(string("zstd"));
+    chunk.extend_from_slice(&(compressed.len() as u64).to_le_bytes());
+    chunk.extend_from_slice(compressed);
+    f.extend(record(0x06, &chunk));
+    f.extend(record(0x0F, &0u32.to_le_bytes())); // data end, no CRC
+    let mut footer = Vec::new();
+    footer.extend_from_slice(&0u64.to_le_bytes());
+    footer.extend_from_slice(&0u64.to_le_bytes());
+    footer.extend_from_slice(&0u32.to_le_bytes());
+    f.extend(record(0x02, &footer));
+    f.extend_from_slice(MAGIC);
+    f
+}
+
+/// zstd frames that decompress to `gib` GiB of zeros: one 64 MiB frame repeated (the decoder
+/// reads concatenated frames as one stream). 12 GiB take about 400 KB.
+fn zeros_bomb(gib: u64) -> Vec<u8> {
+    let mut frame = Vec::new();
+    zstd::stream::copy_encode(std::io::repeat(0).take(64 << 20), &mut frame, 1).unwrap();
+    frame.repeat((gib * 16) as usize)
+}
+
+/// Peak resident memory (KiB) of `defnet ARGS` as a child process, with its exit status and
+/// stderr.
+fn run_measured(args: &[&str]) -> (i64, i32, String) {
+    let child = defnet()
+        .args(args)
+        // Symbolising a backtrace of the debug binary alone costs 300 MB.
+        .env("RUST_BACKTRACE", "0")
+        .env("RUST_LIB_BACKTRACE", "0")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id() as libc::pid_t;
+    let mut stderr = String::new();
+    child
+        .stderr
+        .map(|mut e| e.read_to_string(&mut stderr).unwrap());
+    let mut status = 0;
+    // SAFETY: plain FFI calls on a zeroed rusage; the child is ours and not yet reaped.
+    let maxrss = unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        assert_eq!(libc::wait4(pid, &mut status, 0, &mut usage), pid);
+        usage.ru_maxrss
+    };
+    let code = if libc::WIFEXITED(status) {
+        libc::WEXITSTATUS(status)
+    } else {
+        -1
+    };
+    (maxrss, code, stderr)
+}
+
+fn first_error(path: &Path, limits: ReaderLimits) -> (usize, BagError) {
+    let mut ok = 0;
+    for m in BagReader::open(path)
+        .unwrap()
+        .with_limits(limits)
+        .messages(MessageFilter::all())
+    {
+        match m {
+            Ok(_) => ok += 1,
+            Err(e) => return (ok, e),
+        }
+    }
+    panic!("{}: no error after {ok} messages", path.display());
+}
+
+#[test]
+fn a_chunk_declaring_12_gib_is_refused_with_bounded_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bomb.mcap");
+    std::fs::write(&path, one_chunk_mcap(12 << 30, &zeros_bomb(12))).unwrap();
+    let size = std::fs::metadata(&path).unwrap().len();
+    assert!(size < 1 << 20, "{size}");
+    let (ok, e) = first_error(&path, ReaderLimits::default());
+    assert_eq!(ok, 0);
+    let text = e.to_string();
+    assert!(
+        matches!(e, BagError::Corrupt { .. })
+            && text.contains("bomb.mcap")
+            && text.contains("near byte")
+            && text.contains("max_chunk_bytes"),
+        "{text}"
+    );
+    let (kib, code, stderr) = run_measured(&["bag", "info", path.to_str().unwrap()]);
+    println!(
+        "12 GiB bomb ({size} bytes): defnet bag info peak RSS {:.1} MiB, exit {code}",
+        kib as f64 / 1024.0
+    );
+    assert_ne!(code, 0, "{stderr}");
+    assert!(stderr.contains("max_chunk_bytes"), "{stderr}");
+    assert!(kib < 256 * 1024, "peak RSS {kib} KiB");
+}
+
+#[test]
+fn a_chunk_that_lies_about_its_size_stops_at_the_declaration() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("liar.mcap");
+    // Declares 4 KiB, holds 12 GiB.
+    std::fs::write(&path, one_chunk_mcap(4096, &zeros_bomb(12))).unwrap();
+    let t = std::time::Instant::now();
+    let (_, e) = first_error(&path, ReaderLimits::default());
+    assert!(
+        e.to_string()
+            .contains("decompresses to more than the 4096 bytes"),
+        "{e}"
+    );
+    assert!(t.elapsed().as_secs() < 10, "{:?}", t.elapsed());
+    let (kib, code, stderr) = run_measured(&["bag", "info", path.to_str().unwrap()]);
+    println!(
+        "lying chunk (4 KiB declared, 12 GiB inside): peak RSS {:.1} MiB",
+        kib as f64 / 1024.0
+    );
+    assert_ne!(code, 0, "{stderr}");
+    assert!(kib < 256 * 1024, "peak RSS {kib} KiB");
+}
+
+#[test]
+fn the_chunk_cap_is_a_reader_option() {
+    let sample = repo().join("bags/sample");
+    let all = BagReader::open(&sample)
+        .unwrap()
+        .messages(MessageFilter::all())
+        .count();
+    assert!(all > 100);
+    let (ok, e) = first_error(
+        &sample,
+        ReaderLimits {
+            max_chunk_bytes: 64 << 10,
+        },
+    );
+    assert_eq!(ok, 0);
+    assert!(
+        e.to_string().contains("65536") && e.to_string().contains("max_chunk_bytes"),
+        "{e}"
+    );
+}
+
+/// An unchunked MCAP (as some writers produce) of `n` messages 100 ns apart.
+fn unchunked_bag(path: &Path, n: u64, payload: usize) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .use_chunks(false)
+        .profile("ros2")
+        .create(file)
+        .unwrap();
+    let ty = &defnet_msgs::sensor_msgs::IMAGE;
+    let schema = w
+        .add_schema(&ty.ros_name(), "ros2msg", ty.full_definition().as_bytes())
+        .unwrap();
+    let ch = w
+        .add_channel(schema, "/camera/image_raw", "cdr", &Default::default())
+        .unwrap();
+    let data = vec![7u8; payload];
+    for i in 0..n {
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: 1000 + i * 100,
+            publish_time: 1000 + i * 100,
+        };
+        w.write_to_known_channel(&header, &data).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn unchunked_messages_stream_instead_of_waiting_for_the_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("unchunked.mcap");
+    let n = 200;
+    unchunked_bag(&path, n, 64 << 10);
+    let size = std::fs::metadata(&path).unwrap().len();
+    let reader = BagReader::open(&path).unwrap();
+    let mut messages = reader.messages(MessageFilter::all());
+    let first = messages.next().unwrap().unwrap();
+    assert_eq!(first.log_time, 1000);
+    // Before: every message was held until the end of the file (199 buffered, 12.8 MB read).
+    let (held, _) = messages.buffered();
+    assert!(held <= 1, "{held} messages buffered after the first");
+    assert!(
+        messages.bytes_read() < size / 4,
+        "read {} of {size}",
+        messages.bytes_read()
+    );
+    let mut times = vec![first.log_time];
+    let mut max_held = held;
+    while let Some(m) = messages.next() {
+        times.push(m.unwrap().log_time);
+        max_held = max_held.max(messages.buffered().0);
+    }
+    assert_eq!(times, (0..n).map(|i| 1000 + i * 100).collect::<Vec<_>>());
+    assert!(max_held <= 1, "{max_held}");
+    assert_eq!(messages.out_of_order(), 0);
+}
+
