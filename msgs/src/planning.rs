@@ -1,6 +1,28 @@
 //! What a planner takes from a forecast depth map: the nearest obstacle in a corridor ahead
 //! of the vehicle, and the time to reach it. Camera coordinates: x right, y down, z forward,
 //! metres.
+//!
+//! Invalid input (intrinsics that are not finite, a depth buffer of the wrong size, a
+//! corridor that makes no sense) is an error, never "clear".
+
+use crate::sensor_msgs::{check_intrinsics, CalibrationError};
+
+/// Why a depth map cannot be searched for obstacles.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanningError {
+    #[error(transparent)]
+    Calibration(#[from] CalibrationError),
+    #[error("depth buffer holds {len} values, {width}x{height} needs {expected:?}")]
+    DepthSize {
+        len: usize,
+        width: usize,
+        height: usize,
+        /// `width * height`, `None` when it overflows.
+        expected: Option<usize>,
+    },
+    #[error("corridor {0:?}: sizes must be finite and >= 0, heights ordered, range > 0")]
+    Corridor(Corridor),
+}
 
 /// The volume ahead of the vehicle that must stay clear.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,19 +56,39 @@ impl Default for Corridor {
 
 /// Distance (along z, metres) to the nearest obstacle in `corridor`: the `min_pixels`-th
 /// nearest point inside it. `depth` is `width` x `height` row-major, intrinsics
-/// `[fx, fy, cx, cy]` of that size. `None` when the corridor is clear.
+/// `[fx, fy, cx, cy]` of that size. `Ok(None)` when the corridor is clear; an error when the
+/// intrinsics, the buffer's size or the corridor are invalid.
 pub fn nearest_obstacle(
     depth: &[f32],
     width: usize,
     height: usize,
-    [fx, fy, cx, cy]: [f64; 4],
+    intrinsics: [f64; 4],
     corridor: &Corridor,
-) -> Option<f64> {
+) -> Result<Option<f64>, PlanningError> {
+    check_intrinsics(intrinsics)?;
+    let expected = width.checked_mul(height);
+    if expected != Some(depth.len()) {
+        return Err(PlanningError::DepthSize {
+            len: depth.len(),
+            width,
+            height,
+            expected,
+        });
+    }
+    let c = corridor;
+    let sizes = [c.width_m, c.camera_height_m, c.min_height_m, c.max_height_m];
+    if !(sizes.iter().all(|v| v.is_finite() && *v >= 0.0)
+        && c.min_height_m <= c.max_height_m
+        && c.max_range_m > 0.0)
+    {
+        return Err(PlanningError::Corridor(*c));
+    }
+    let [fx, fy, cx, cy] = intrinsics;
     let mut zs: Vec<f64> = Vec::new();
     for v in 0..height {
         let ry = (v as f64 - cy) / fy;
         for u in 0..width {
-            let z = depth.get(v * width + u).copied().unwrap_or(f32::NAN) as f64;
+            let z = depth[v * width + u] as f64;
             if !(z.is_finite() && z > 0.0 && z <= corridor.max_range_m) {
                 continue;
             }
@@ -61,11 +103,11 @@ pub fn nearest_obstacle(
         }
     }
     if zs.len() < corridor.min_pixels.max(1) {
-        return None;
+        return Ok(None);
     }
     let i = corridor.min_pixels.max(1) - 1;
     zs.select_nth_unstable_by(i, f64::total_cmp);
-    Some(zs[i])
+    Ok(Some(zs[i]))
 }
 
 /// Time to collision from successive nearest-obstacle distances.
@@ -109,7 +151,7 @@ mod tests {
                 depth[v * w + u] = (32.0 * 1.65 / (v as f64 - 15.5)) as f32;
             }
         }
-        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), None);
+        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Ok(None));
         // A wall 12 m ahead filling the centre columns.
         for v in 0..h {
             for u in 28..36 {
@@ -118,7 +160,48 @@ mod tests {
                 }
             }
         }
-        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Some(12.0));
+        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Ok(Some(12.0)));
+    }
+
+    #[test]
+    fn invalid_input_is_an_error_never_clear() {
+        let (w, h) = (16usize, 8usize);
+        let depth = vec![f32::INFINITY; w * h];
+        let c = Corridor::default();
+        let good = [8.0, 8.0, 7.5, 3.5];
+        assert_eq!(nearest_obstacle(&depth, w, h, good, &c), Ok(None));
+        for i in 0..4 {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                let mut k = good;
+                k[i] = bad;
+                assert!(
+                    matches!(
+                        nearest_obstacle(&depth, w, h, k, &c),
+                        Err(PlanningError::Calibration(_))
+                    ),
+                    "{k:?}"
+                );
+            }
+        }
+        for k in [[0.0, 8.0, 7.5, 3.5], [8.0, -1.0, 7.5, 3.5]] {
+            assert!(nearest_obstacle(&depth, w, h, k, &c).is_err(), "{k:?}");
+        }
+        assert!(matches!(
+            nearest_obstacle(&depth[1..], w, h, good, &c),
+            Err(PlanningError::DepthSize { .. })
+        ));
+        assert!(matches!(
+            nearest_obstacle(&depth, usize::MAX, 2, good, &c),
+            Err(PlanningError::DepthSize { expected: None, .. })
+        ));
+        let nan_corridor = Corridor {
+            width_m: f64::NAN,
+            ..c
+        };
+        assert!(matches!(
+            nearest_obstacle(&depth, w, h, good, &nan_corridor),
+            Err(PlanningError::Corridor(_))
+        ));
     }
 
     #[test]

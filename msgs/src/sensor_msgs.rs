@@ -104,8 +104,42 @@ impl CameraInfo {
         }
     }
 
-    /// `(fx, fy, cx, cy)` from `k`, pixels.
+    /// `(fx, fy, cx, cy)` from `k`, pixels, unchecked (see [`CameraInfo::calibration`]).
     pub fn intrinsics(&self) -> (f64, f64, f64, f64) {
         (self.k[0], self.k[4], self.k[2], self.k[5])
+    }
+
+    /// `[fx, fy, cx, cy]` (pixels) when this is a usable pinhole calibration: a nonzero
+    /// size, every entry of `k` finite and positive focal lengths.
+    pub fn calibration(&self) -> Result<[f64; 4], CalibrationError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(CalibrationError::EmptySize(self.width, self.height));
+        }
+        if let Some((index, &value)) = self.k.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(CalibrationError::NonFinite { index, value });
+        }
+        let (fx, fy, cx, cy) = self.intrinsics();
+        check_intrinsics([fx, fy, cx, cy])?;
+        Ok([fx, fy, cx, cy])
+    }
+}
+
+/// Why a calibration cannot be used to place pixels in space.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("camera_info size {0}x{1} is empty")]
+    EmptySize(u32, u32),
+    #[error("camera_info K[{index}] = {value} is not finite")]
+    NonFinite { index: usize, value: f64 },
+    #[error("intrinsics [fx, fy, cx, cy] = {0:?}: need finite values and fx, fy > 0")]
+    Intrinsics([f64; 4]),
+}
+
+/// Checks pinhole intrinsics `[fx, fy, cx, cy]` (pixels): all finite, fx and fy > 0.
+pub fn check_intrinsics(k: [f64; 4]) -> Result<(), CalibrationError> {
+    if k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0 {
+        Ok(())
+    } else {
+        Err(CalibrationError::Intrinsics(k))
     }
 }

@@ -8,7 +8,7 @@ use anyhow::{anyhow, Result};
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::ipc::{DepthSubscriber, ServiceConfig};
-use defnet_msgs::planning::{nearest_obstacle, Corridor, TimeToCollision};
+use defnet_msgs::planning::{nearest_obstacle, Corridor, PlanningError, TimeToCollision};
 use defnet_msgs::sensor_msgs::CameraInfo;
 use futures::StreamExt;
 use std::time::{Duration, Instant};
@@ -20,8 +20,11 @@ pub struct ProbeLine {
     pub sequence: u64,
     /// Target stamp of the forecast, nanoseconds.
     pub target_stamp_ns: i64,
-    /// Nearest obstacle in the corridor, metres (None: clear).
+    /// Nearest obstacle in the corridor, metres (None: clear, or see `invalid`).
     pub nearest_m: Option<f64>,
+    /// Why this forecast could not be searched (bad intrinsics or buffer): neither clear
+    /// nor blocked.
+    pub invalid: Option<String>,
     /// Seconds to reach it at the current closing speed (None: not closing).
     pub ttc_s: Option<f64>,
     /// Receipt time minus the source frame's stamp, milliseconds (meaningful when the
@@ -31,6 +34,15 @@ pub struct ProbeLine {
 
 impl std::fmt::Display for ProbeLine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if let Some(why) = &self.invalid {
+            return write!(
+                f,
+                "k{} #{} target {:.3} s: INVALID forecast ({why}): no obstacle information",
+                self.k,
+                self.sequence,
+                self.target_stamp_ns as f64 * 1e-9
+            );
+        }
         let near = self
             .nearest_m
             .map(|d| format!("{d:.2} m"))
@@ -54,6 +66,17 @@ impl std::fmt::Display for ProbeLine {
 pub enum Source {
     Ipc,
     Dds,
+}
+
+/// The distance, or why there is none to give (logged).
+fn split(r: Result<Option<f64>, PlanningError>) -> (Option<f64>, Option<String>) {
+    match r {
+        Ok(near) => (near, None),
+        Err(e) => {
+            tracing::error!("forecast cannot be searched for obstacles: {e}");
+            (None, Some(e.to_string()))
+        }
+    }
 }
 
 fn wall_ns() -> i64 {
@@ -105,18 +128,19 @@ fn probe_ipc(
         let mut lines = Vec::new();
         // Every waiting sample is read in place, without copying the depth map.
         sub.drain(|h, depth| {
-            let near = nearest_obstacle(
+            let (near, invalid) = split(nearest_obstacle(
                 depth,
                 h.width as usize,
                 h.height as usize,
                 [h.fx, h.fy, h.cx, h.cy],
                 corridor,
-            );
+            ));
             lines.push(ProbeLine {
                 k: h.k as usize,
                 sequence: h.sequence,
                 target_stamp_ns: h.target_stamp_ns,
                 nearest_m: near,
+                invalid,
                 ttc_s: ttc.update(h.target_stamp_ns, near),
                 age_ms: (wall_ns() - h.source_stamp_ns) as f64 * 1e-6,
             });
@@ -186,19 +210,20 @@ async fn probe_dds(
                     (ci.width, ci.height),
                     (f.depth.width, f.depth.height),
                 );
-                let near = nearest_obstacle(
+                let (near, invalid) = split(nearest_obstacle(
                     &depth,
                     f.depth.width as usize,
                     f.depth.height as usize,
                     kk,
                     corridor,
-                );
+                ));
                 let target = f.header.stamp.as_nanos();
                 let line = ProbeLine {
                     k: f.horizon_frames as usize,
                     sequence: n as u64 + 1,
                     target_stamp_ns: target,
                     nearest_m: near,
+                    invalid,
                     ttc_s: ttc.update(target, near),
                     age_ms: (wall_ns() - f.source_stamp.as_nanos()) as f64 * 1e-6,
                 };
