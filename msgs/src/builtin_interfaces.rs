@@ -23,12 +23,30 @@ ros_message!(
 );
 
 impl Time {
-    /// Time from nanoseconds since the epoch (negative times round toward minus infinity).
+    /// Earliest representable time.
+    pub const MIN: Time = Time {
+        sec: i32::MIN,
+        nanosec: 0,
+    };
+    /// Latest representable time.
+    pub const MAX: Time = Time {
+        sec: i32::MAX,
+        nanosec: 999_999_999,
+    };
+
+    /// Time from nanoseconds since the epoch (negative times round toward minus infinity);
+    /// beyond the range of `sec` (about 1901..2038) it saturates at [`Time::MIN`] /
+    /// [`Time::MAX`] instead of wrapping.
     pub fn from_nanos(ns: i64) -> Self {
-        Time {
-            sec: ns.div_euclid(1_000_000_000) as i32,
+        Self::try_from_nanos(ns).unwrap_or(if ns < 0 { Time::MIN } else { Time::MAX })
+    }
+
+    /// Time from nanoseconds since the epoch; `None` when `sec` cannot hold it.
+    pub fn try_from_nanos(ns: i64) -> Option<Self> {
+        Some(Time {
+            sec: i32::try_from(ns.div_euclid(1_000_000_000)).ok()?,
             nanosec: ns.rem_euclid(1_000_000_000) as u32,
-        }
+        })
     }
 
     /// Nanoseconds since the epoch.
@@ -68,5 +86,32 @@ mod tests {
                 nanosec: 999_999_999
             }
         );
+    }
+
+    #[test]
+    fn out_of_range_saturates_instead_of_wrapping() {
+        // 2^31 s after the epoch: `as i32` made this 1901.
+        let ns = (i32::MAX as i64 + 1) * 1_000_000_000;
+        assert_eq!(Time::from_nanos(ns), Time::MAX);
+        assert_eq!(Time::try_from_nanos(ns), None);
+        assert_eq!(Time::from_nanos(i64::MAX), Time::MAX);
+        assert_eq!(Time::from_nanos(i64::MIN), Time::MIN);
+        assert_eq!(Time::MAX.as_nanos() + 1, ns);
+        assert_eq!(Time::from_nanos(Time::MIN.as_nanos()), Time::MIN);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn from_nanos_never_panics_and_is_monotonic(a: i64, b: i64) {
+            let (ta, tb) = (Time::from_nanos(a), Time::from_nanos(b));
+            proptest::prop_assert!(ta.nanosec < 1_000_000_000);
+            if a <= b {
+                proptest::prop_assert!(ta <= tb);
+            }
+            if let Some(t) = Time::try_from_nanos(a) {
+                proptest::prop_assert_eq!(t.as_nanos(), a);
+                proptest::prop_assert_eq!(t, ta);
+            }
+        }
     }
 }
