@@ -389,3 +389,147 @@ fn falling_behind_skips_to_the_newest_window_with_bounded_memory() {
     assert!(frames[0].reset);
     assert_eq!(frames.len(), 8);
 }
+
+#[test]
+fn camera_info_with_non_finite_or_zero_intrinsics_is_rejected_and_counted() {
+    let d = drive();
+    let mut p = pipeline();
+    // The first calibrations are broken (NaN cx, Inf K[8], fx 0): refused, so frames wait.
+    let mut bad = Vec::new();
+    for (i, v) in [(2, f64::NAN), (8, f64::INFINITY), (0, 0.0), (4, -1.0)] {
+        let mut info = d.info.clone();
+        info.k[i] = v;
+        bad.push(info);
+    }
+    for info in &bad {
+        let out = p.handle(Input::CameraInfo(Box::new(info.clone())), Instant::now());
+        assert!(out.is_empty());
+    }
+    assert_eq!(
+        p.diag.get(Reason::CameraInfoInvalid),
+        4,
+        "{:?}",
+        p.diag.counts
+    );
+    assert!(p.front.camera_info().is_none());
+    let out = feed(&mut p, None, &d.frames[..3]);
+    assert_eq!(total(&out), 0);
+    assert!(p.diag.get(Reason::CameraInfoMissing) > 0);
+    // A good one is taken; a NaN one later does not replace it and frames go on.
+    let out = feed(&mut p, Some(&d.info), &d.frames[3..12]);
+    assert!(total(&out) > 0);
+    p.handle(Input::CameraInfo(Box::new(bad[0].clone())), Instant::now());
+    assert_eq!(p.diag.get(Reason::CameraInfoInvalid), 5);
+    let out = feed(&mut p, None, &d.frames[12..16]);
+    assert!(out.iter().all(|&n| n == 2), "{out:?}");
+    assert!(p.front.camera_info().unwrap().k[2].is_finite());
+}
+
+#[test]
+fn replay_at_a_rate_survives_a_bag_whose_log_times_go_backwards() {
+    use defnet::bag::BagWriterOptions;
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("backwards.mcap");
+    let r = BagReader::open(repo().join("bags/sample")).unwrap();
+    // One message per chunk, so the reader cannot reorder them: the first 40 messages in
+    // order, then 10 logged 5 s before the first.
+    let mut w = BagWriter::create_with(
+        &bag,
+        BagWriterOptions {
+            chunk_size: 1,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut ids = BTreeMap::new();
+    let mut t0 = None;
+    for (i, m) in r.messages(MessageFilter::all()).take(50).enumerate() {
+        let m = m.unwrap();
+        let id = *ids
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
+        let t0 = *t0.get_or_insert(m.log_time);
+        let log = if i < 40 {
+            m.log_time
+        } else {
+            t0 - 5_000_000_000
+        };
+        w.write_cdr(id, log, m.publish_time, &m.data).unwrap();
+    }
+    w.finish().unwrap();
+    let logs: Vec<u64> = BagReader::open(&bag)
+        .unwrap()
+        .messages(MessageFilter::all())
+        .map(|m| m.unwrap().log_time)
+        .collect();
+    assert!(
+        logs[1..].iter().any(|&t| t < logs[0]),
+        "the bag must go back"
+    );
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    p.weights = repo().join("models");
+    // Before: `log - t0` overflowed (a panic here, in a debug build; a sleep of centuries
+    // in release).
+    let s = replay(
+        &bag,
+        &p,
+        &ReplayOptions {
+            out: dir.path().join("out.mcap"),
+            rate: Some(100.0),
+            outputs_only: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(s.messages_in, 50);
+    assert!(s.wall_s < 30.0, "{}", s.wall_s);
+}
+
+#[test]
+fn images_over_the_size_limits_are_dropped_and_counted() {
+    let d = drive();
+    let (w, h) = (d.info.width, d.info.height);
+    let mut params = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    params.weights = repo().join("models");
+    // Exactly the drive's size passes.
+    params.limits.max_image_width = w;
+    params.limits.max_image_height = h;
+    let mut p = Pipeline::new(&params).unwrap();
+    let out = feed(&mut p, Some(&d.info), &d.frames[..12]);
+    assert_eq!(total(&out), clean_forecasts(12));
+    assert_eq!(p.diag.get(Reason::TooLarge), 0);
+    // A row more than allowed: the camera_info, images and flows are refused.
+    params.limits.max_image_height = h - 1;
+    let mut p = Pipeline::new(&params).unwrap();
+    let out = feed(&mut p, Some(&d.info), &d.frames[..5]);
+    assert_eq!(total(&out), 0);
+    assert_eq!(
+        p.diag.get(Reason::TooLarge),
+        1 + 2 * 5,
+        "{:?}",
+        p.diag.counts
+    );
+    // The byte budget alone: the flows (8 bytes a pixel) are over it, the images not.
+    params.limits.max_image_height = h;
+    params.limits.max_image_bytes = (w * h * 3) as u64;
+    let mut p = Pipeline::new(&params).unwrap();
+    let out = feed(&mut p, Some(&d.info), &d.frames[..5]);
+    assert_eq!(total(&out), 0);
+    assert_eq!(p.diag.get(Reason::TooLarge), 5, "{:?}", p.diag.counts);
+    // Invalid limits are refused at start.
+    let bad = "/**:\n  ros__parameters:\n    limits.max_image_bytes: 0\n";
+    assert!(NodeParams::from_yaml(bad).is_err());
+    // The chunk cap reaches replay's reader: the bundled bag's 4 MiB chunks are refused.
+    params.limits.max_chunk_bytes = 1 << 20;
+    let dir = tempfile::tempdir().unwrap();
+    let s = replay(
+        &repo().join("bags/sample"),
+        &params,
+        &ReplayOptions {
+            out: dir.path().join("out.mcap"),
+            rate: None,
+            outputs_only: true,
+        },
+    )
+    .unwrap();
+    assert_eq!((s.messages_in, s.frames), (0, 0));
+}

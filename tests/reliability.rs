@@ -237,3 +237,99 @@ fn unchunked_messages_stream_instead_of_waiting_for_the_end() {
     assert_eq!(messages.out_of_order(), 0);
 }
 
+// ---------------------------------------------------------------------------------------------
+// Extreme stamps through the front end.
+
+mod stamps {
+    use defnet::pipeline::diagnostics::Diagnostics;
+    use defnet::pipeline::frontend::{Frontend, FrontendOptions, MAX_DT_NS};
+    use defnet::pipeline::outputs::target_stamp_ns;
+    use defnet_msgs::builtin_interfaces::Time;
+    use defnet_msgs::image::Encoding;
+    use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+    use defnet_msgs::std_msgs::Header;
+    use proptest::prelude::*;
+    use std::time::Instant;
+
+    fn pair(t: Time) -> (Image, Image) {
+        let header = Header {
+            stamp: t,
+            frame_id: "cam".into(),
+        };
+        let img = Image::from_bytes(header.clone(), 8, 4, Encoding::Rgb8, vec![9; 96]).unwrap();
+        let flow = Image::from_f32(header, 8, 4, Encoding::F32C2, &[0.5; 64]).unwrap();
+        (img, flow)
+    }
+
+    fn stamp() -> impl Strategy<Value = Time> {
+        prop_oneof![
+            (any::<i32>(), any::<u32>()).prop_map(|(sec, nanosec)| Time { sec, nanosec }),
+            Just(Time::MAX),
+            Just(Time::MIN),
+            Just(Time::default()),
+        ]
+    }
+
+    /// Stamps: a start, then steps that are mostly small, some huge, some backwards.
+    fn timeline() -> impl Strategy<Value = Vec<i64>> {
+        (
+            stamp(),
+            proptest::collection::vec(
+                prop_oneof![
+                    4 => 1i64..200_000_000,
+                    1 => any::<i64>(),
+                    1 => Just(i64::MAX),
+                    1 => -2_000_000_000i64..0,
+                ],
+                1..30,
+            ),
+        )
+            .prop_map(|(t0, steps)| {
+                let mut t = t0.as_nanos();
+                let mut v = vec![t];
+                for s in steps {
+                    t = t.saturating_add(s);
+                    v.push(t);
+                }
+                v
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig {
+            cases: 128,
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        })]
+        /// No panic (in this debug build, overflow panics), dt stays in (0, 10 s], and every
+        /// target stamp and its ROS time are computed without wrapping.
+        #[test]
+        fn extreme_stamps_never_panic_and_dt_stays_bounded(ns in timeline(), k in 1usize..2000) {
+            let mut front = Frontend::new(FrontendOptions {
+                height: 4,
+                width: 8,
+                span: 10,
+                sync_tolerance_ns: 5_000_000,
+                max_pending: 4,
+                gap_reset_factor: 1.0,
+                max_image: (64, 64, 1 << 20),
+            });
+            let mut diag = Diagnostics::new();
+            let info = CameraInfo::pinhole(Header::default(), 8, 4, 4.0, 4.0, 3.5, 1.5);
+            front.camera_info_in(info, &mut diag);
+            for t in ns {
+                let (img, flow) = pair(Time::from_nanos(t));
+                front.image_in(img, Instant::now(), &mut diag);
+                if let Some(frame) = front.flow_in(flow, Instant::now(), &mut diag) {
+                    if let Some(dt) = frame.dt_ns {
+                        prop_assert!(dt > 0 && dt <= MAX_DT_NS, "dt {}", dt);
+                    }
+                    let target = target_stamp_ns(frame.stamp_ns, k, frame.dt_ns.unwrap_or(0));
+                    prop_assert!(target >= frame.stamp_ns);
+                    let _ = Time::from_nanos(target);
+                }
+            }
+        }
+    }
+}
+

@@ -19,8 +19,11 @@ pub enum Reason {
     ResolutionMismatch,
     /// Frames before the first camera_info.
     CameraInfoMissing,
-    /// camera_info size differs from the image's, or its K is not a pinhole matrix.
+    /// camera_info size differs from the image's.
     CameraInfoMismatch,
+    /// camera_info that is no usable pinhole calibration: empty size, a non-finite entry of
+    /// K, or fx/fy <= 0 (dropped; the previous calibration stays).
+    CameraInfoInvalid,
     /// Flow with NaN or Inf vectors (read as zero motion; the frame is used).
     FlowNonFinite,
     /// A frame whose stamp was already processed.
@@ -39,16 +42,23 @@ pub enum Reason {
     SkippedBehind,
     /// Camera-height scaling found no ground plane; the forecast is not published.
     NoGroundPlane,
+    /// An image, flow or camera_info over the size limits (`limits.*`).
+    TooLarge,
+    /// The model thread failed (a panic); its batch of frames is lost.
+    ModelFailure,
+    /// Messages not recorded because the recorder's queue was over its byte budget.
+    RecordDropped,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 15] = [
+    pub const ALL: [Reason; 19] = [
         Reason::MalformedCdr,
         Reason::WrongEncoding,
         Reason::BadSize,
         Reason::ResolutionMismatch,
         Reason::CameraInfoMissing,
         Reason::CameraInfoMismatch,
+        Reason::CameraInfoInvalid,
         Reason::FlowNonFinite,
         Reason::DuplicateStamp,
         Reason::OutOfOrder,
@@ -58,6 +68,9 @@ impl Reason {
         Reason::QueueOverflow,
         Reason::SkippedBehind,
         Reason::NoGroundPlane,
+        Reason::TooLarge,
+        Reason::ModelFailure,
+        Reason::RecordDropped,
     ];
 
     /// The diagnostics key.
@@ -69,6 +82,7 @@ impl Reason {
             Reason::ResolutionMismatch => "resolution_mismatch",
             Reason::CameraInfoMissing => "camera_info_missing",
             Reason::CameraInfoMismatch => "camera_info_mismatch",
+            Reason::CameraInfoInvalid => "camera_info_invalid",
             Reason::FlowNonFinite => "flow_nonfinite",
             Reason::DuplicateStamp => "duplicate_stamp",
             Reason::OutOfOrder => "out_of_order",
@@ -78,6 +92,9 @@ impl Reason {
             Reason::QueueOverflow => "queue_overflow",
             Reason::SkippedBehind => "skipped_behind",
             Reason::NoGroundPlane => "no_ground_plane",
+            Reason::TooLarge => "too_large",
+            Reason::ModelFailure => "model_failure",
+            Reason::RecordDropped => "record_dropped",
         }
     }
 
@@ -105,6 +122,8 @@ pub struct Diagnostics {
     all_latency: Vec<f64>,
     /// Last reason text per reason, for the status message.
     last_detail: BTreeMap<Reason, String>,
+    /// A model failure in this period: the next report is an ERROR.
+    failure: Option<String>,
 }
 
 /// Latency percentiles, seconds.
@@ -156,6 +175,31 @@ impl Diagnostics {
             period_latency: Vec::new(),
             all_latency: Vec::new(),
             last_detail: BTreeMap::new(),
+            failure: None,
+        }
+    }
+
+    /// The model failed: logged at ERROR now, counted, and the next report is an ERROR.
+    pub fn model_failed(&mut self, detail: impl Into<String>) {
+        let detail = detail.into();
+        tracing::error!(reason = Reason::ModelFailure.key(), "{detail}");
+        *self.counts.entry(Reason::ModelFailure).or_default() += 1;
+        *self.period_counts.entry(Reason::ModelFailure).or_default() += 1;
+        self.last_detail
+            .insert(Reason::ModelFailure, detail.clone());
+        self.failure = Some(detail);
+    }
+
+    /// Raises the total under `reason` to `total` (for counters kept elsewhere, such as
+    /// the recorder's drops), counting the difference.
+    pub fn count_up_to(&mut self, reason: Reason, total: u64, detail: &str) {
+        let now = self.get(reason);
+        if total > now {
+            let n = total - now;
+            *self.counts.entry(reason).or_default() = total;
+            *self.period_counts.entry(reason).or_default() += n;
+            tracing::warn!(reason = reason.key(), count = total, "{detail}");
+            self.last_detail.insert(reason, detail.to_string());
         }
     }
 
@@ -232,7 +276,9 @@ impl Diagnostics {
                 format!("{} +{n} ({detail})", r.key())
             })
             .collect();
-        let (level, message) = if grew.is_empty() {
+        let (level, message) = if let Some(f) = self.failure.take() {
+            (DiagnosticStatus::ERROR, format!("model failed: {f}"))
+        } else if grew.is_empty() {
             (DiagnosticStatus::OK, "ok".to_string())
         } else {
             (DiagnosticStatus::WARN, grew.join("; "))

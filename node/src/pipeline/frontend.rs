@@ -44,11 +44,16 @@ pub struct FrontendOptions {
     pub max_pending: usize,
     /// A gap longer than `span * dt * gap_reset_factor` restarts the window.
     pub gap_reset_factor: f64,
+    /// Largest image or flow accepted: width, height (pixels) and payload (bytes).
+    pub max_image: (u32, u32, u64),
 }
 
 const DT_HISTORY: usize = 15;
 /// Before dt is known, a jump back of more than this is a loop, not a late frame.
 const DEFAULT_JUMP_NS: i64 = 1_000_000_000;
+/// Longest frame period taken into dt, nanoseconds (10 s): a longer gap, even the first one,
+/// restarts the window instead of stretching dt (and the target stamps t + k dt).
+pub const MAX_DT_NS: i64 = 10_000_000_000;
 /// Frames held while no camera_info has arrived: a driver's first camera_info may reach us
 /// just after its first image and flow (DDS gives no order across topics).
 pub const FRAMES_AWAITING_INFO: usize = 2;
@@ -84,14 +89,21 @@ impl Frontend {
 
     /// Takes a camera_info (the newest valid one wins); returns the frames held for it.
     pub fn camera_info_in(&mut self, info: CameraInfo, diag: &mut Diagnostics) -> Vec<Prepared> {
-        let (fx, fy, _, _) = info.intrinsics();
-        if info.width == 0 || info.height == 0 || !(fx > 0.0 && fy > 0.0) {
+        let (w, h, _) = self.opts.max_image;
+        if info.width > w || info.height > h {
             diag.count(
-                Reason::CameraInfoMismatch,
+                Reason::TooLarge,
                 format!(
-                    "camera_info {}x{} with fx={fx} fy={fy} is not a usable pinhole calibration",
+                    "camera_info {}x{} dropped: over the limits {w}x{h}",
                     info.width, info.height
                 ),
+            );
+            return Vec::new();
+        }
+        if let Err(e) = info.calibration() {
+            diag.count(
+                Reason::CameraInfoInvalid,
+                format!("camera_info dropped, not a usable pinhole calibration: {e}"),
             );
             return Vec::new();
         }
@@ -109,8 +121,30 @@ impl Frontend {
         received: Instant,
         diag: &mut Diagnostics,
     ) -> Option<Prepared> {
+        if !self.size_ok("image", &image, diag) {
+            return None;
+        }
         let pair = self.sync.push_image(image, diag)?;
         self.accept(pair, received, diag)
+    }
+
+    /// Whether `m` is within the size limits (counted as `too_large` if not).
+    fn size_ok(&self, what: &str, m: &Image, diag: &mut Diagnostics) -> bool {
+        let (w, h, bytes) = self.opts.max_image;
+        if m.width <= w && m.height <= h && m.data.len() as u64 <= bytes {
+            return true;
+        }
+        diag.count(
+            Reason::TooLarge,
+            format!(
+                "{what} at {} ns dropped: {}x{} with {} bytes is over the limits {w}x{h}, {bytes} bytes",
+                m.header.stamp.as_nanos(),
+                m.width,
+                m.height,
+                m.data.len()
+            ),
+        );
+        false
     }
 
     /// Takes a flow field; returns a frame when it completes one.
@@ -120,6 +154,9 @@ impl Frontend {
         received: Instant,
         diag: &mut Diagnostics,
     ) -> Option<Prepared> {
+        if !self.size_ok("flow", &flow, diag) {
+            return None;
+        }
         let pair = self.sync.push_flow(flow, diag)?;
         self.accept(pair, received, diag)
     }
@@ -251,12 +288,12 @@ impl Frontend {
             return None;
         }
         if stamp < last {
-            if last - stamp > span_ns.unwrap_or(DEFAULT_JUMP_NS) {
+            if last.saturating_sub(stamp) > span_ns.unwrap_or(DEFAULT_JUMP_NS) {
                 diag.count(
                     Reason::TimeJumpBack,
                     format!(
                         "time jumped back {:.3} s (bag loop?): window restarts",
-                        (last - stamp) as f64 * 1e-9
+                        last.saturating_sub(stamp) as f64 * 1e-9
                     ),
                 );
                 self.last_stamp = Some(stamp);
@@ -267,14 +304,16 @@ impl Frontend {
                 Reason::OutOfOrder,
                 format!(
                     "frame at {stamp} ns dropped: {:.3} s older than the newest",
-                    (last - stamp) as f64 * 1e-9
+                    last.saturating_sub(stamp) as f64 * 1e-9
                 ),
             );
             return None;
         }
         self.last_stamp = Some(stamp);
-        let gap = stamp - last;
-        if span_ns.is_some_and(|s| gap > s) {
+        // Stamps are ROS times (|t| < 2^31 s), so the difference cannot overflow; saturate
+        // anyway.
+        let gap = stamp.saturating_sub(last);
+        if span_ns.is_some_and(|s| gap > s) || gap > MAX_DT_NS {
             diag.count(
                 Reason::GapReset,
                 format!(

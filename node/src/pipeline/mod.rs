@@ -118,6 +118,11 @@ pub fn frontend_for(p: &NodeParams, backend: &Backend) -> Frontend {
         sync_tolerance_ns: (p.sync_tolerance_ms * 1e6) as i64,
         max_pending: p.max_pending,
         gap_reset_factor: p.gap_reset_factor,
+        max_image: (
+            p.limits.max_image_width,
+            p.limits.max_image_height,
+            p.limits.max_image_bytes,
+        ),
     })
 }
 

@@ -38,10 +38,16 @@ pub struct ForecastOutput {
     pub received: std::time::Instant,
 }
 
+/// `source + k * dt`, nanoseconds, saturating at the ends of `i64`.
+pub fn target_stamp_ns(source_ns: i64, k: usize, dt_ns: i64) -> i64 {
+    let k = i64::try_from(k).unwrap_or(i64::MAX);
+    source_ns.saturating_add(k.saturating_mul(dt_ns))
+}
+
 impl ForecastOutput {
-    /// Target stamp t + k * dt, nanoseconds.
+    /// Target stamp t + k * dt, nanoseconds (saturating: never wraps, never panics).
     pub fn target_stamp_ns(&self) -> i64 {
-        self.source_stamp_ns + self.k as i64 * self.dt_ns
+        target_stamp_ns(self.source_stamp_ns, self.k, self.dt_ns)
     }
 
     /// Copies the depth values (row-major) into `out`, which must hold `width * height`.
@@ -52,7 +58,7 @@ impl ForecastOutput {
 
     /// The depth values, row-major.
     pub fn depth_values(&self) -> Vec<f32> {
-        let mut v = vec![0f32; (self.width * self.height) as usize];
+        let mut v = vec![0f32; self.width as usize * self.height as usize];
         self.copy_depth(&mut v);
         v
     }

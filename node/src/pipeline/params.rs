@@ -168,6 +168,59 @@ impl Default for IpcParams {
     }
 }
 
+/// What the node does when the model thread fails (a panic, e.g. a libtorch error).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelFailurePolicy {
+    /// Report it (log, diagnostics ERROR), reload the weights and go on; the window restarts.
+    Restart,
+    /// Report it and stop the node with a non-zero exit status.
+    Exit,
+}
+
+/// Resource limits against oversized or hostile input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitParams {
+    /// Widest image or flow accepted, pixels; wider ones are dropped (`too_large`).
+    pub max_image_width: u32,
+    /// Tallest image or flow accepted, pixels.
+    pub max_image_height: u32,
+    /// Largest image or flow payload (`data`) accepted, bytes.
+    pub max_image_bytes: u64,
+    /// Largest decompressed MCAP chunk read from a bag (replay), bytes; a chunk declaring
+    /// or holding more is an error naming the file and offset.
+    pub max_chunk_bytes: u64,
+}
+
+impl Default for LimitParams {
+    fn default() -> Self {
+        LimitParams {
+            max_image_width: 8192,
+            max_image_height: 8192,
+            max_image_bytes: 256 << 20,
+            max_chunk_bytes: crate::bag::DEFAULT_MAX_CHUNK_BYTES,
+        }
+    }
+}
+
+/// `--record`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordParams {
+    /// Serialised messages waiting for the disk at most, bytes; beyond it new messages are
+    /// not recorded and are counted (`record_dropped`). The model never waits for the disk.
+    pub max_queue_bytes: u64,
+}
+
+impl Default for RecordParams {
+    fn default() -> Self {
+        RecordParams {
+            max_queue_bytes: 256 << 20,
+        }
+    }
+}
+
 /// Every parameter of the node.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -205,12 +258,17 @@ pub struct NodeParams {
     pub max_pending: usize,
     /// A stamp gap longer than the window's span (in frames) times this resets the window.
     pub gap_reset_factor: f64,
-    /// Period of `/diagnostics`, seconds.
+    /// Period of `/diagnostics`, seconds, in [0.001, 3600].
     pub diagnostics_period_s: f64,
+    /// restart or exit (non-zero) when the model thread fails; either way it is logged and
+    /// `/diagnostics` reports ERROR at once.
+    pub on_model_failure: ModelFailurePolicy,
     pub topics: TopicParams,
     pub qos: QosParams,
     pub discovery: DiscoveryParams,
     pub ipc: IpcParams,
+    pub limits: LimitParams,
+    pub record: RecordParams,
 }
 
 impl Default for NodeParams {
@@ -232,10 +290,13 @@ impl Default for NodeParams {
             max_pending: 16,
             gap_reset_factor: 1.0,
             diagnostics_period_s: 1.0,
+            on_model_failure: ModelFailurePolicy::Restart,
             topics: TopicParams::default(),
             qos: QosParams::default(),
             discovery: DiscoveryParams::default(),
             ipc: IpcParams::default(),
+            limits: LimitParams::default(),
+            record: RecordParams::default(),
         }
     }
 }
@@ -303,19 +364,40 @@ impl NodeParams {
         if self.max_queue == 0 || self.max_pending == 0 || self.qos.depth == 0 {
             return bad("max_queue, max_pending and qos.depth must be >= 1");
         }
-        if self.gap_reset_factor.is_nan() || self.gap_reset_factor <= 0.0 {
-            return bad("gap_reset_factor: must be > 0");
+        if self.max_queue > 100_000 || self.max_pending > 100_000 || self.qos.depth > 10_000 {
+            return bad("max_queue, max_pending (at most 100000) or qos.depth (10000) too large");
         }
-        if self.diagnostics_period_s.is_nan() || self.diagnostics_period_s <= 0.0 {
-            return bad("diagnostics_period_s: must be > 0");
+        if !(self.gap_reset_factor > 0.0 && self.gap_reset_factor <= 1000.0) {
+            return bad("gap_reset_factor: must be in (0, 1000]");
+        }
+        if !(self.diagnostics_period_s >= 1e-3 && self.diagnostics_period_s <= 3600.0) {
+            return bad("diagnostics_period_s: must be in [0.001, 3600]");
+        }
+        if self.horizons.iter().any(|&k| k > 1000) || self.window > 1000 || self.stride > 1000 {
+            return bad("horizons, window and stride: at most 1000 frames");
         }
         if self.scale_mode == ScaleParam::CameraHeight
-            && (self.camera_height_m.is_nan() || self.camera_height_m <= 0.0)
+            && !(self.camera_height_m > 0.0 && self.camera_height_m.is_finite())
         {
-            return bad("camera_height_m: must be > 0 with scale_mode camera_height");
+            return bad("camera_height_m: must be finite and > 0 with scale_mode camera_height");
         }
-        if self.ipc.enabled && (self.ipc.buffer == 0 || self.ipc.max_subscribers == 0) {
-            return bad("ipc.buffer and ipc.max_subscribers must be >= 1");
+        let l = &self.limits;
+        if l.max_image_width == 0 || l.max_image_height == 0 || l.max_image_bytes == 0 {
+            return bad(
+                "limits.max_image_width, max_image_height and max_image_bytes must be >= 1",
+            );
+        }
+        if l.max_chunk_bytes < 1024 {
+            return bad("limits.max_chunk_bytes: at least 1024 bytes");
+        }
+        if self.record.max_queue_bytes == 0 {
+            return bad("record.max_queue_bytes must be >= 1");
+        }
+        if self.ipc.enabled
+            && !((1..=1024).contains(&self.ipc.buffer)
+                && (1..=1024).contains(&self.ipc.max_subscribers))
+        {
+            return bad("ipc.buffer and ipc.max_subscribers must be in [1, 1024]");
         }
         Ok(())
     }

@@ -3,7 +3,9 @@
 
 pub mod compare;
 
-use crate::bag::{BagMessage, BagReader, BagWriter, MessageFilter, QosProfile, TopicId};
+use crate::bag::{
+    BagMessage, BagReader, BagWriter, MessageFilter, QosProfile, ReaderLimits, TopicId,
+};
 use crate::model::eval::{to_gt_size, Mean, Metrics};
 use crate::pipeline::diagnostics::{Percentiles, Reason};
 use crate::pipeline::outputs::ForecastOutput;
@@ -238,7 +240,11 @@ fn input_of(p: &NodeParams, msg: &BagMessage) -> Option<Result<Input, String>> {
 /// Replays `bag` through the pipeline `params` describe and writes the output bag.
 pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<ReplaySummary> {
     let start = Instant::now();
-    let reader = BagReader::open(bag).with_context(|| format!("opening {}", bag.display()))?;
+    let reader = BagReader::open(bag)
+        .with_context(|| format!("opening {}", bag.display()))?
+        .with_limits(ReaderLimits {
+            max_chunk_bytes: params.limits.max_chunk_bytes,
+        });
     let mut pipeline = Pipeline::new(params)?;
     let mut writer =
         BagWriter::create(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
@@ -247,7 +253,8 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
     let mut accuracy = Accuracy::default();
     let mut forecasts: BTreeMap<usize, u64> = BTreeMap::new();
     let mut messages_in = 0u64;
-    let period_ns = (params.diagnostics_period_s * 1e9) as u64;
+    // At least 1 ns: a period that rounds to 0 must not divide by zero below.
+    let period_ns = ((params.diagnostics_period_s * 1e9) as u64).max(1);
     let mut next_report: Option<u64> = None;
     let mut first_log: Option<u64> = None;
     let mut last_log = 0u64;
@@ -265,7 +272,9 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
         last_log = log;
         let t0 = *first_log.get_or_insert(log);
         if let Some(rate) = opts.rate {
-            let due = Duration::from_secs_f64((log - t0) as f64 * 1e-9 / rate);
+            // Out-of-order bags: a message logged before the first is due at once.
+            let due = Duration::try_from_secs_f64(log.saturating_sub(t0) as f64 * 1e-9 / rate)
+                .unwrap_or(Duration::MAX);
             if let Some(wait) = due.checked_sub(start.elapsed()) {
                 std::thread::sleep(wait);
             }
@@ -301,19 +310,20 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
             accuracy.forecast(f);
             *forecasts.entry(f.k).or_default() += 1;
         }
-        let due = *next_report.get_or_insert(log + period_ns);
+        let due = *next_report.get_or_insert(log.saturating_add(period_ns));
         if log >= due {
             let report = pipeline.diag.report(
-                Time::from_nanos(log as i64),
+                Time::from_nanos(i64::try_from(log).unwrap_or(i64::MAX)),
                 params.diagnostics_period_s,
                 &params.node_name,
             );
             writer.write(outputs.diagnostics, log, &report)?;
-            next_report = Some(due + period_ns * ((log - due) / period_ns + 1));
+            next_report =
+                Some(due.saturating_add(period_ns.saturating_mul((log - due) / period_ns + 1)));
         }
     }
     let report = pipeline.diag.report(
-        Time::from_nanos(last_log as i64),
+        Time::from_nanos(i64::try_from(last_log).unwrap_or(i64::MAX)),
         params.diagnostics_period_s,
         &params.node_name,
     );
