@@ -484,6 +484,99 @@ fn replay_at_a_rate_survives_a_bag_whose_log_times_go_backwards() {
     assert!(s.wall_s < 30.0, "{}", s.wall_s);
 }
 
+/// Feeds `frames` through a front end and a supervised backend that panics at frame
+/// `panic_at`; returns forecasts per frame, or the error that stopped it.
+fn supervised(
+    policy: defnet::pipeline::params::ModelFailurePolicy,
+    panic_at: u64,
+    frames: usize,
+) -> (
+    Vec<usize>,
+    Option<String>,
+    std::sync::Mutex<defnet::pipeline::diagnostics::Diagnostics>,
+) {
+    use defnet::pipeline::diagnostics::Diagnostics;
+    use defnet::pipeline::supervisor::Supervisor;
+    use defnet::pipeline::{frontend_for, load_backend};
+    let d = drive();
+    let mut params = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
+    params.weights = repo().join("models");
+    let mut backend = load_backend(&params).unwrap();
+    backend.inject_panic_at_frame(Some(panic_at));
+    let mut front = frontend_for(&params, &backend);
+    let diag = std::sync::Mutex::new(Diagnostics::new());
+    let mut sup = Supervisor::new(backend, policy, Box::new(move || load_backend(&params)));
+    front.camera_info_in(d.info.clone(), &mut diag.lock().unwrap());
+    let mut out = Vec::new();
+    for (i, f) in &d.frames[..frames] {
+        let frame = {
+            let mut g = diag.lock().unwrap();
+            front.image_in(i.clone(), Instant::now(), &mut g);
+            front.flow_in(f.clone(), Instant::now(), &mut g)
+        };
+        let Some(frame) = frame else {
+            out.push(0);
+            continue;
+        };
+        match sup.run(vec![frame], &diag) {
+            Ok(done) => out.push(done.outputs.len()),
+            Err(e) => return (out, Some(e.to_string()), diag),
+        }
+    }
+    (out, None, diag)
+}
+
+#[test]
+fn a_model_panic_is_reported_at_once_and_the_backend_restarts() {
+    use defnet::pipeline::params::ModelFailurePolicy;
+    use defnet_msgs::diagnostic_msgs::DiagnosticStatus;
+    let (out, err, diag) = supervised(ModelFailurePolicy::Restart, 12, 30);
+    assert_eq!(err, None);
+    let mut diag = diag.into_inner().unwrap();
+    assert_eq!(diag.get(Reason::ModelFailure), 1);
+    let report = diag.report(Time::default(), 1.0, "test");
+    let status = &report.status[0];
+    assert_eq!(status.level, DiagnosticStatus::ERROR, "{status:?}");
+    assert!(
+        status
+            .message
+            .contains("injected model failure at frame 12")
+            && status.message.contains("reloaded"),
+        "{}",
+        status.message
+    );
+    let value = |k: &str| {
+        status
+            .values
+            .iter()
+            .find(|v| v.key == k)
+            .map(|v| v.value.clone())
+    };
+    assert_eq!(value("model_failure").as_deref(), Some("1"));
+    // The next period is no longer an error.
+    let next = diag.report(Time::default(), 1.0, "test");
+    assert_ne!(next.status[0].level, DiagnosticStatus::ERROR);
+    // Frames 10 and 11 forecast, 12 is lost, the reloaded model refills its window (13-21)
+    // and forecasts again from frame 22 on.
+    assert_eq!(out[9..12], [2, 2, 0], "{out:?}");
+    assert!(out[12..21].iter().all(|&n| n == 0), "{out:?}");
+    assert!(out[21..].iter().all(|&n| n == 2), "{out:?}");
+}
+
+#[test]
+fn a_model_panic_under_on_model_failure_exit_stops_with_an_error() {
+    use defnet::pipeline::params::ModelFailurePolicy;
+    use defnet_msgs::diagnostic_msgs::DiagnosticStatus;
+    let (out, err, diag) = supervised(ModelFailurePolicy::Exit, 11, 30);
+    assert_eq!(out.len(), 10, "stops at frame 11");
+    let err = err.expect("an error");
+    assert!(err.contains("injected model failure at frame 11"), "{err}");
+    let mut diag = diag.into_inner().unwrap();
+    let report = diag.report(Time::default(), 1.0, "test");
+    assert_eq!(report.status[0].level, DiagnosticStatus::ERROR);
+    assert!(report.status[0].message.contains("on_model_failure: exit"));
+}
+
 #[test]
 fn images_over_the_size_limits_are_dropped_and_counted() {
     let d = drive();

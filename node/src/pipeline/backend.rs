@@ -48,6 +48,10 @@ pub struct Backend {
     scaling: Scaling,
     model_ids: BTreeMap<usize, Arc<str>>,
     sequence: BTreeMap<usize, u64>,
+    /// Frames processed since this backend was built.
+    frames: u64,
+    /// Fault injection for tests: panic when processing this frame (1-based).
+    panic_at_frame: Option<u64>,
 }
 
 impl Backend {
@@ -64,7 +68,22 @@ impl Backend {
             scaling,
             model_ids,
             sequence: BTreeMap::new(),
+            frames: 0,
+            panic_at_frame: None,
         }
+    }
+
+    /// Testing only: the `n`-th frame processed from now on (1-based) panics, as a libtorch
+    /// error would; `None` disarms it.
+    #[doc(hidden)]
+    pub fn inject_panic_at_frame(&mut self, n: Option<u64>) {
+        self.frames = 0;
+        self.panic_at_frame = n;
+    }
+
+    /// Continues the output sequence numbers of `old` (a backend this one replaces).
+    pub fn continue_sequences(&mut self, old: &Backend) {
+        self.sequence = old.sequence.clone();
     }
 
     /// Frames the window spans.
@@ -76,6 +95,10 @@ impl Backend {
     /// it. Frames with `reset` restart the window. Forecasts that could not be published
     /// come back as reasons, for the caller's diagnostics.
     pub fn process(&mut self, frame: &Prepared, forecast: bool) -> Processed {
+        self.frames += 1;
+        if self.panic_at_frame == Some(self.frames) {
+            panic!("injected model failure at frame {}", self.frames);
+        }
         let mut dropped = Vec::new();
         let outputs = self.forecasts(frame, forecast, &mut dropped);
         Processed { outputs, dropped }
@@ -116,7 +139,7 @@ impl Backend {
             }
             let mut depth = depth.contiguous();
             if let Scaling::CameraHeight(metres) = self.scaling {
-                let n = (w * h) as usize;
+                let n = w as usize * h as usize;
                 let mut v = vec![0f32; n];
                 depth.copy_data(&mut v, n);
                 match camera_height_scale(&v, w as usize, h as usize, k, metres) {

@@ -10,6 +10,7 @@ pub mod frontend;
 pub mod outputs;
 pub mod params;
 pub mod queue;
+pub mod supervisor;
 pub mod sync;
 
 use crate::model::forecaster::Forecaster;

@@ -6,11 +6,11 @@ use super::dds;
 use super::ipc::IpcOutputs;
 use super::recorder::{RecordSender, Recorder};
 use crate::bag::QosProfile as BagQos;
-use crate::pipeline::backend::Backend;
 use crate::pipeline::diagnostics::{Diagnostics, Reason};
 use crate::pipeline::frontend::Frontend;
 use crate::pipeline::params::{NodeParams, QosParam};
-use crate::pipeline::queue::{process_batch, FrameQueue};
+use crate::pipeline::queue::FrameQueue;
+use crate::pipeline::supervisor::Supervisor;
 use crate::pipeline::{frontend_for, load_backend};
 use anyhow::{Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
@@ -43,6 +43,12 @@ struct Shared {
     queue: Mutex<FrameQueue>,
     ready: Condvar,
     stop: AtomicBool,
+    /// Publish `/diagnostics` now (a model failure must not wait for the period).
+    diag_now: tokio::sync::Notify,
+    /// Why the node must stop with an error (the model failed under `on_model_failure:
+    /// exit`); `fatal_now` wakes the main task.
+    fatal: Mutex<Option<String>>,
+    fatal_now: tokio::sync::Notify,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -64,7 +70,12 @@ fn bag_qos(q: QosParam, depth: usize) -> BagQos {
     }
 }
 
-/// Runs the node until SIGINT/SIGTERM (or `opts.duration`).
+/// Environment variable for tests: the model thread panics at this frame (1-based), as a
+/// libtorch error would, to exercise `on_model_failure`.
+pub const INJECT_PANIC_ENV: &str = "DEFNET_TEST_MODEL_PANIC_AT_FRAME";
+
+/// Runs the node until SIGINT/SIGTERM (or `opts.duration`); an error when the model failed
+/// and `on_model_failure` is `exit`.
 pub fn run(params: NodeParams, opts: RunOptions) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -75,15 +86,37 @@ pub fn run(params: NodeParams, opts: RunOptions) -> Result<()> {
 
 async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     // Weights first: a bad path fails before anything joins the graph.
-    let backend = load_backend(&p)?;
+    let mut backend = load_backend(&p)?;
+    if let Some(n) = std::env::var(INJECT_PANIC_ENV)
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        tracing::warn!("{INJECT_PANIC_ENV}: the model will panic at frame {n}");
+        backend.inject_panic_at_frame(Some(n));
+    }
     let shared = Arc::new(Shared {
         front: Mutex::new(frontend_for(&p, &backend)),
         diag: Mutex::new(Diagnostics::new()),
         queue: Mutex::new(FrameQueue::new(p.max_queue)),
         ready: Condvar::new(),
         stop: AtomicBool::new(false),
+        diag_now: tokio::sync::Notify::new(),
+        fatal: Mutex::new(None),
+        fatal_now: tokio::sync::Notify::new(),
     });
-    let recorder = opts.record.as_deref().map(Recorder::start).transpose()?;
+    let supervisor = {
+        let p = p.clone();
+        Supervisor::new(
+            backend,
+            p.on_model_failure,
+            Box::new(move || load_backend(&p)),
+        )
+    };
+    let recorder = opts
+        .record
+        .as_deref()
+        .map(|path| Recorder::start(path, p.record.max_queue_bytes))
+        .transpose()?;
     let rec = recorder.as_ref().and_then(Recorder::sender);
 
     let ctx = dds::context(&p)?;
@@ -124,7 +157,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         let (shared, p, rec) = (shared.clone(), p.clone(), rec.clone());
         std::thread::Builder::new()
             .name("defnet-model".into())
-            .spawn(move || model_thread(backend, outputs, shared, &p, rec))?
+            .spawn(move || model_thread(supervisor, outputs, shared, &p, rec))?
     };
 
     let in_bag_qos = bag_qos(p.qos.input, p.qos.depth);
@@ -205,9 +238,22 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
             let mut tick = tokio::time::interval(period);
             tick.tick().await;
             loop {
-                tick.tick().await;
-                let stamp = Time::from_nanos(now_ns() as i64);
-                let report = lock(&shared.diag).report(stamp, p.diagnostics_period_s, &p.node_name);
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = shared.diag_now.notified() => {}
+                }
+                let stamp = Time::from_nanos(i64::try_from(now_ns()).unwrap_or(i64::MAX));
+                let report = {
+                    let mut diag = lock(&shared.diag);
+                    if let Some(rec) = &rec {
+                        diag.count_up_to(
+                            Reason::RecordDropped,
+                            rec.dropped(),
+                            "recorder over its byte budget (record.max_queue_bytes): messages not recorded",
+                        );
+                    }
+                    diag.report(stamp, p.diagnostics_period_s, &p.node_name)
+                };
                 if let Some(rec) = &rec {
                     rec.send(
                         &p.topics.diagnostics,
@@ -229,8 +275,12 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         flow = %p.topics.flow,
         "node running"
     );
-    wait_for_stop(opts.duration).await?;
+    wait_for_stop(opts.duration, &shared.fatal_now).await?;
     tracing::info!("stopping");
+    if lock(&shared.fatal).is_some() {
+        // Let the diagnostics task publish the ERROR before it is stopped.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
     shared.stop.store(true, Ordering::SeqCst);
     shared.ready.notify_all();
     for t in &tasks {
@@ -247,6 +297,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     if let Some(r) = recorder {
         r.finish()?;
     }
+    let fatal = lock(&shared.fatal).take();
     let d = lock(&shared.diag);
     let lat = d.latency_total();
     tracing::info!(
@@ -256,10 +307,13 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         latency_p99_ms = format!("{:.1}", lat.p99 * 1e3),
         "node stopped"
     );
-    Ok(())
+    match fatal {
+        Some(why) => Err(anyhow::anyhow!("{why} (on_model_failure: exit)")),
+        None => Ok(()),
+    }
 }
 
-async fn wait_for_stop(duration: Option<Duration>) -> Result<()> {
+async fn wait_for_stop(duration: Option<Duration>, fatal: &tokio::sync::Notify) -> Result<()> {
     use tokio::signal::unix::{signal, SignalKind};
     let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
     let mut int = signal(SignalKind::interrupt()).context("SIGINT handler")?;
@@ -273,6 +327,7 @@ async fn wait_for_stop(duration: Option<Duration>) -> Result<()> {
         _ = term.recv() => {},
         _ = int.recv() => {},
         _ = timer => {},
+        _ = fatal.notified() => {},
     }
     Ok(())
 }
@@ -280,7 +335,7 @@ async fn wait_for_stop(duration: Option<Duration>) -> Result<()> {
 type OutputPublishers = BTreeMap<usize, (Publisher<Image>, Publisher<DepthForecast>)>;
 
 fn model_thread(
-    mut backend: Backend,
+    mut supervisor: Supervisor,
     outputs: OutputPublishers,
     shared: Arc<Shared>,
     p: &NodeParams,
@@ -302,6 +357,7 @@ fn model_thread(
         None
     };
     let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
+    let mut reported_failures = 0;
     loop {
         let frames = {
             let mut q = lock(&shared.queue);
@@ -313,9 +369,20 @@ fn model_thread(
             }
             q.take()
         };
-        let done = process_batch(&mut backend, frames, &mut |r, d| {
-            lock(&shared.diag).count(r, d)
-        });
+        let done = match supervisor.run(frames, &shared.diag) {
+            Ok(done) => done,
+            Err(e) => {
+                // Reported (log, counter) by the supervisor; publish the ERROR now and stop.
+                *lock(&shared.fatal) = Some(e.to_string());
+                shared.diag_now.notify_one();
+                shared.fatal_now.notify_one();
+                return;
+            }
+        };
+        if lock(&shared.diag).get(Reason::ModelFailure) > reported_failures {
+            reported_failures = lock(&shared.diag).get(Reason::ModelFailure);
+            shared.diag_now.notify_one();
+        }
         {
             let mut diag = lock(&shared.diag);
             for (reason, detail) in done.dropped {
