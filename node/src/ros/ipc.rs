@@ -1,5 +1,8 @@
-//! Publishing forecasts over iceoryx2: each depth map is written straight into a loaned
-//! shared-memory sample, then the horizon's event service wakes the subscribers.
+//! Publishing forecasts over iceoryx2: each depth map is written into a loaned shared-memory
+//! sample (initialised by iceoryx2, then filled from the tensor), then the horizon's event
+//! service wakes the subscribers.
+// Shared memory is only touched through iceoryx2's initialising writes.
+#![forbid(unsafe_code)]
 
 use crate::pipeline::outputs::ForecastOutput;
 use anyhow::{anyhow, Result};
@@ -58,7 +61,7 @@ impl IpcOutputs {
             .horizons
             .get_mut(&f.k)
             .ok_or_else(|| anyhow!("no iceoryx2 service for k{}", f.k))?;
-        let n = (f.width * f.height) as usize;
+        let n = f.width as usize * f.height as usize;
         if h.publisher.is_none() {
             // Sized by the first forecast; grows (power of two) if the resolution changes.
             h.publisher = Some(
@@ -91,14 +94,11 @@ impl IpcOutputs {
             height: f.height,
             scale_mode: f.scale_mode as u32,
         };
-        let payload = sample.payload_mut();
-        // SAFETY: `payload` is `n` f32 slots of loaned memory; `copy_depth` writes all `n`
-        // before `assume_init`, and f32 has no invalid bit patterns.
-        let sample = unsafe {
-            let slots = std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut f32, n);
-            f.copy_depth(slots);
-            sample.assume_init()
-        };
+        // Initialised through iceoryx2 (no reference to uninitialised shared memory is
+        // ever made), then overwritten in place from the tensor: one memset more than a raw
+        // write (tens of microseconds for 2 MiB), no unsafe code.
+        let mut sample = sample.write_from_fn(|_| f32::NAN);
+        f.copy_depth(sample.payload_mut());
         sample
             .send()
             .map_err(|e| anyhow!("iceoryx2 send k{}: {e:?}", f.k))?;
