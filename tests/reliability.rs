@@ -238,6 +238,101 @@ fn unchunked_messages_stream_instead_of_waiting_for_the_end() {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Offline tools on malformed bags.
+
+fn rgb(w: u32, h: u32, stamp_ns: i64) -> defnet_msgs::sensor_msgs::Image {
+    use defnet_msgs::image::Encoding;
+    use defnet_msgs::std_msgs::Header;
+    let header = Header {
+        stamp: defnet_msgs::builtin_interfaces::Time::from_nanos(stamp_ns),
+        frame_id: "cam".into(),
+    };
+    defnet_msgs::sensor_msgs::Image::from_bytes(
+        header,
+        w,
+        h,
+        Encoding::Rgb8,
+        vec![100; (w * h * 3) as usize],
+    )
+    .unwrap()
+}
+
+#[test]
+fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
+    use defnet::bag::{BagWriter, QosProfile};
+    use defnet_msgs::image::Encoding;
+    use defnet_msgs::sensor_msgs::IMAGE;
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, Box<dyn Fn(i64) -> defnet_msgs::sensor_msgs::Image>); 3] = [
+        (
+            "/camera/depth_gt",
+            Box::new(|t| {
+                let mut m = rgb(4, 4, t);
+                m.encoding = "32FC1".into();
+                m.step = 16;
+                m.data = vec![0; 64];
+                m
+            }),
+        ),
+        (
+            "/camera/flow",
+            Box::new(|t| {
+                let mut m = rgb(8, 2, t);
+                m.encoding = Encoding::F32C2.as_str().into();
+                m.step = 64;
+                m.data = vec![0; 128];
+                m
+            }),
+        ),
+        (
+            "/camera/flow_occlusion",
+            Box::new(|t| {
+                let mut m = rgb(8, 4, t);
+                m.encoding = "mono8".into();
+                m.step = 8;
+                m.data = vec![0; 5]; // claims 8x4, holds 5 bytes
+                m
+            }),
+        ),
+    ];
+    for (i, (topic, make)) in cases.iter().enumerate() {
+        let bag = dir.path().join(format!("bad{i}.mcap"));
+        let mut w = BagWriter::create(&bag).unwrap();
+        let img = w
+            .add_topic("/camera/image_raw", &IMAGE, QosProfile::sensor_data())
+            .unwrap();
+        let other = w
+            .add_topic(topic, &IMAGE, QosProfile::sensor_data())
+            .unwrap();
+        if *topic == "/camera/flow_occlusion" {
+            // A good flow beside the bad mask, so the mask is read.
+            let flow = w
+                .add_topic("/camera/flow", &IMAGE, QosProfile::sensor_data())
+                .unwrap();
+            let mut f = rgb(8, 4, 1000);
+            f.encoding = "32FC2".into();
+            f.step = 64;
+            f.data = vec![0; 256];
+            w.write(flow, 1000, &f).unwrap();
+        }
+        w.write(img, 1000, &rgb(8, 4, 1000)).unwrap();
+        w.write(other, 1000, &make(1000)).unwrap();
+        w.finish().unwrap();
+        let out = dir.path().join(format!("sheet{i}.png"));
+        let r = std::panic::catch_unwind(|| defnet::viz::contact_sheet(&bag, &out, 4));
+        let r = r.unwrap_or_else(|_| panic!("contact sheet panicked on a bad {topic}"));
+        let e = r.expect_err(topic);
+        assert!(format!("{e:#}").contains(topic), "{e:#}");
+    }
+    // The colour maps take short buffers without panicking (missing pixels are black).
+    let d = defnet::viz::depth_image(&[5.0; 3], 8, 4, 2.0, 80.0);
+    assert_eq!(d.get_pixel(7, 3).0, [0, 0, 0]);
+    let f = defnet::viz::flow_image(&[1.0; 5], Some(&[1]), 8, 4, 1.0);
+    assert_eq!(f.get_pixel(0, 0).0, [96, 96, 96]);
+    assert_eq!(f.get_pixel(7, 3).0, [0, 0, 0]);
+}
+
+// ---------------------------------------------------------------------------------------------
 // Extreme stamps through the front end.
 
 mod stamps {

@@ -2,6 +2,7 @@
 
 use crate::bag::{BagError, BagReader, MessageFilter};
 use crate::topics;
+use anyhow::Context;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::Image;
 use image::{Rgb, RgbImage};
@@ -27,12 +28,17 @@ fn colour_map(x: f32) -> Rgb<u8> {
     Rgb([c[0], c[1], c[2]])
 }
 
+/// Row-major index of pixel (x, y), in `usize` (no `u32` overflow).
+fn at(x: u32, y: u32, width: u32) -> usize {
+    y as usize * width as usize + x as usize
+}
+
 /// Depth (metres) as colours by inverse depth between `min` and `max` metres; non-finite
-/// depth (sky, unknown) is black.
+/// depth (sky, unknown) and pixels missing from a short buffer are black.
 pub fn depth_image(depth: &[f32], width: u32, height: u32, min: f32, max: f32) -> RgbImage {
     let (lo, hi) = (1.0 / max, 1.0 / min);
     RgbImage::from_fn(width, height, |x, y| {
-        let d = depth[(y * width + x) as usize];
+        let d = depth.get(at(x, y, width)).copied().unwrap_or(f32::NAN);
         if d.is_finite() && d > 0.0 {
             colour_map((1.0 / d.clamp(min, max) - lo) / (hi - lo))
         } else {
@@ -41,10 +47,10 @@ pub fn depth_image(depth: &[f32], width: u32, height: u32, min: f32, max: f32) -
     })
 }
 
-/// Values in [0, 1] through the colour map (NaN black).
+/// Values in [0, 1] through the colour map (NaN and missing pixels black).
 pub fn colour_map_image(values: &[f32], width: u32, height: u32) -> RgbImage {
     RgbImage::from_fn(width, height, |x, y| {
-        let v = values[(y * width + x) as usize];
+        let v = values.get(at(x, y, width)).copied().unwrap_or(f32::NAN);
         if v.is_finite() {
             colour_map(v)
         } else {
@@ -54,7 +60,8 @@ pub fn colour_map_image(values: &[f32], width: u32, height: u32) -> RgbImage {
 }
 
 /// Flow (du, dv pixels) in the usual colour wheel: hue is direction, saturation is magnitude
-/// relative to `max_magnitude`. Pixels flagged in `mask` are grey.
+/// relative to `max_magnitude`. Pixels flagged in `mask` are grey; pixels missing from a
+/// short buffer are black.
 pub fn flow_image(
     flow: &[f32],
     mask: Option<&[u8]>,
@@ -63,11 +70,13 @@ pub fn flow_image(
     max_magnitude: f32,
 ) -> RgbImage {
     RgbImage::from_fn(width, height, |x, y| {
-        let i = (y * width + x) as usize;
-        if mask.is_some_and(|m| m[i] != 0) {
+        let i = at(x, y, width);
+        if mask.is_some_and(|m| m.get(i).is_some_and(|&v| v != 0)) {
             return Rgb([96, 96, 96]);
         }
-        let (u, v) = (flow[2 * i], flow[2 * i + 1]);
+        let (Some(&u), Some(&v)) = (flow.get(2 * i), flow.get(2 * i + 1)) else {
+            return Rgb([0, 0, 0]);
+        };
         let m = ((u * u + v * v).sqrt() / max_magnitude).min(1.0);
         let hue = (v.atan2(u) / std::f32::consts::TAU).rem_euclid(1.0) * 6.0;
         let c = |n: f32| {
@@ -88,8 +97,12 @@ fn paste(sheet: &mut RgbImage, tile: &RgbImage, x0: u32, y0: u32) {
     }
 }
 
+/// Largest contact sheet drawn, bytes of RGB (a malformed bag must not ask for more).
+const MAX_SHEET_BYTES: u64 = 1 << 30;
+
 /// Writes a PNG with one row per chosen frame (`frames` evenly spaced over the bag) and the
 /// columns image | ground-truth depth | flow (occluded grey) for the bag's camera topics.
+/// Every image is checked against the first one's size: a malformed bag is an error.
 pub fn contact_sheet(bag: &Path, out: &Path, frames: usize) -> anyhow::Result<()> {
     let reader = BagReader::open(bag)?;
     let wanted = [
@@ -128,18 +141,45 @@ pub fn contact_sheet(bag: &Path, out: &Path, frames: usize) -> anyhow::Result<()
         .collect();
     let first = &complete[0][topics::IMAGE];
     let (w, h) = (first.width, first.height);
+    let sheet_bytes = (w as u64 * 3)
+        .checked_mul(h as u64)
+        .and_then(|b| b.checked_mul(n as u64 * 3));
+    anyhow::ensure!(
+        w > 0 && h > 0 && sheet_bytes.is_some_and(|b| b <= MAX_SHEET_BYTES),
+        "{}: images of {w}x{h} make a contact sheet over {MAX_SHEET_BYTES} bytes (or are empty)",
+        bag.display()
+    );
     let mut sheet = RgbImage::new(w * 3, h * n as u32);
+    let size_of = |topic: &str, m: &Image| {
+        anyhow::ensure!(
+            (m.width, m.height) == (w, h),
+            "{}: {topic} at {} ns is {}x{}, the images {w}x{h}",
+            bag.display(),
+            m.header.stamp.as_nanos(),
+            m.width,
+            m.height
+        );
+        Ok(())
+    };
+    let at = |topic: &str, m: &Image| {
+        format!(
+            "{}: {topic} at {} ns",
+            bag.display(),
+            m.header.stamp.as_nanos()
+        )
+    };
     for (row, &i) in picks.iter().enumerate() {
         let set = complete[i];
         let y0 = row as u32 * h;
         let img = &set[topics::IMAGE];
-        anyhow::ensure!(
-            (img.width, img.height) == (w, h),
-            "image size changes within the bag"
-        );
+        size_of(topics::IMAGE, img)?;
         let rgb = img.to_rgb8().map_err(|e| BagError::NotABag {
             path: bag.into(),
-            why: e.to_string(),
+            why: format!(
+                "{} at {} ns: {e}",
+                topics::IMAGE,
+                img.header.stamp.as_nanos()
+            ),
         })?;
         paste(
             &mut sheet,
@@ -148,12 +188,28 @@ pub fn contact_sheet(bag: &Path, out: &Path, frames: usize) -> anyhow::Result<()
             y0,
         );
         if let Some(d) = set.get(topics::DEPTH_GT) {
-            let depth = d.to_f32(Encoding::F32C1)?;
+            size_of(topics::DEPTH_GT, d)?;
+            let depth = d
+                .to_f32(Encoding::F32C1)
+                .with_context(|| at(topics::DEPTH_GT, d))?;
             paste(&mut sheet, &depth_image(&depth, w, h, 2.0, 80.0), w, y0);
         }
         if let Some(f) = set.get(topics::FLOW) {
-            let flow = f.to_f32(Encoding::F32C2)?;
-            let mask = set.get(topics::FLOW_OCCLUSION).map(|m| m.data.clone());
+            size_of(topics::FLOW, f)?;
+            let flow = f
+                .to_f32(Encoding::F32C2)
+                .with_context(|| at(topics::FLOW, f))?;
+            let mask = match set.get(topics::FLOW_OCCLUSION) {
+                Some(m) => {
+                    size_of(topics::FLOW_OCCLUSION, m)?;
+                    m.layout_as(&[Encoding::Mono8])
+                        .with_context(|| at(topics::FLOW_OCCLUSION, m))?;
+                    // Dense rows (step may pad them): one grey byte per pixel.
+                    let grey = m.to_rgb8().with_context(|| at(topics::FLOW_OCCLUSION, m))?;
+                    Some(grey.into_iter().step_by(3).collect::<Vec<u8>>())
+                }
+                None => None,
+            };
             // Saturate at the 95th percentile so that a few fast pixels do not wash out the rest.
             let mut mags: Vec<f32> = flow
                 .chunks(2)
