@@ -428,3 +428,424 @@ mod stamps {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Bounded mutation fuzzing: seeded, a few seconds each, run with the suite. A panic is
+// counted (not propagated) so that the report says how many; any panic fails the test and
+// its input is written under target/fuzz-crashes/ to be kept in tests/regressions/.
+
+mod fuzz {
+    use super::common::repo;
+    use defnet::bag::{
+        BagInfo, BagReader, BagWriter, BagWriterOptions, Compression, MessageFilter,
+    };
+    use defnet_msgs::RosMessage;
+    use std::panic::{catch_unwind, AssertUnwindSafe};
+    use std::path::{Path, PathBuf};
+
+    /// xorshift64*: deterministic, no dependency.
+    pub struct Rng(u64);
+    impl Rng {
+        pub fn new(seed: u64) -> Self {
+            Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
+        }
+        pub fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+        }
+        pub fn below(&mut self, n: usize) -> usize {
+            (self.next() % n.max(1) as u64) as usize
+        }
+    }
+
+    /// Values a length or count field is most likely to be wrong with.
+    const INTERESTING: [u32; 8] = [0, 1, 3, 0x7f, 0xffff, 0x7fff_ffff, 0xffff_ffff, 0x1000_0000];
+
+    /// 1-4 mutations of `input`; `focus` (if any) is where most of them land.
+    pub fn mutate(rng: &mut Rng, input: &[u8], focus: Option<std::ops::Range<usize>>) -> Vec<u8> {
+        let mut v = input.to_vec();
+        for _ in 0..1 + rng.below(4) {
+            let len = v.len().max(1);
+            let pos = match &focus {
+                Some(r) if rng.below(4) != 0 && r.start < r.end.min(len) => {
+                    r.start + rng.below(r.end.min(len) - r.start)
+                }
+                _ => rng.below(len),
+            };
+            match rng.below(7) {
+                0 if !v.is_empty() => {
+                    let i = pos % v.len();
+                    v[i] ^= 1 << rng.below(8);
+                }
+                1 if !v.is_empty() => {
+                    let i = pos % v.len();
+                    v[i] = rng.next() as u8;
+                }
+                2 => v.truncate(pos),
+                3 => {
+                    let n = 1 + rng.below(16);
+                    let bytes: Vec<u8> = (0..n).map(|_| rng.next() as u8).collect();
+                    let at = pos.min(v.len());
+                    v.splice(at..at, bytes);
+                }
+                4 if v.len() >= 4 => {
+                    let at = (pos & !3).min(v.len() - 4);
+                    let x = INTERESTING[rng.below(INTERESTING.len())];
+                    v[at..at + 4].copy_from_slice(&x.to_le_bytes());
+                }
+                5 if v.len() >= 8 => {
+                    let at = pos.min(v.len() - 8);
+                    let x = [0u64, u64::MAX, 1 << 40, v.len() as u64 * 2][rng.below(4)];
+                    v[at..at + 8].copy_from_slice(&x.to_le_bytes());
+                }
+                _ => {
+                    let at = pos.min(v.len());
+                    let n = rng.below(64).min(v.len() - at);
+                    let copy = v[at..at + n].to_vec();
+                    v.splice(at..at, copy);
+                }
+            }
+        }
+        v
+    }
+
+    /// Runs `f` on every input, counting panics; saves the inputs that panicked.
+    pub struct Harness {
+        pub name: &'static str,
+        pub tried: usize,
+        pub panics: Vec<PathBuf>,
+    }
+
+    impl Harness {
+        pub fn new(name: &'static str) -> Self {
+            Harness {
+                name,
+                tried: 0,
+                panics: Vec::new(),
+            }
+        }
+
+        pub fn run(&mut self, input: &[u8], f: impl FnOnce(&[u8])) {
+            self.tried += 1;
+            if catch_unwind(AssertUnwindSafe(|| f(input))).is_err() {
+                let dir = repo().join("target/fuzz-crashes");
+                let _ = std::fs::create_dir_all(&dir);
+                let p = dir.join(format!("{}-{}.bin", self.name, self.tried));
+                let _ = std::fs::write(&p, input);
+                self.panics.push(p);
+            }
+        }
+
+        pub fn report(&self) {
+            println!(
+                "fuzz {}: {} inputs, {} panics",
+                self.name,
+                self.tried,
+                self.panics.len()
+            );
+            assert!(
+                self.panics.is_empty(),
+                "{}: {} inputs panicked, saved as {:?}",
+                self.name,
+                self.panics.len(),
+                self.panics
+            );
+        }
+    }
+
+    /// Decodes `bytes` as every message type, and uses what decodes the way the node would.
+    pub fn decode_everything(bytes: &[u8]) {
+        use defnet_msgs as m;
+        macro_rules! each {
+            ($($t:ty),*) => { $( let _ = <$t>::from_cdr(bytes); )* };
+        }
+        each!(
+            m::builtin_interfaces::Time,
+            m::std_msgs::Header,
+            m::sensor_msgs::RegionOfInterest,
+            m::geometry_msgs::Vector3,
+            m::geometry_msgs::Point,
+            m::geometry_msgs::Quaternion,
+            m::geometry_msgs::Transform,
+            m::geometry_msgs::TransformStamped,
+            m::geometry_msgs::Pose,
+            m::geometry_msgs::PoseStamped,
+            m::tf2_msgs::TFMessage,
+            m::diagnostic_msgs::KeyValue,
+            m::diagnostic_msgs::DiagnosticStatus,
+            m::diagnostic_msgs::DiagnosticArray
+        );
+        if let Ok(img) = m::sensor_msgs::Image::from_cdr(bytes) {
+            use_image(&img);
+        }
+        if let Ok(info) = m::sensor_msgs::CameraInfo::from_cdr(bytes) {
+            let _ = info.calibration();
+        }
+        if let Ok(f) = m::defnet_msgs::DepthForecast::from_cdr(bytes) {
+            use_image(&f.depth);
+            if let Ok(d) = f.depth.to_f32(m::Encoding::F32C1) {
+                let k = [f.depth.width as f64, f.depth.width as f64, 1.0, 1.0];
+                let _ = m::planning::nearest_obstacle(
+                    &d,
+                    f.depth.width as usize,
+                    f.depth.height as usize,
+                    k,
+                    &m::planning::Corridor::default(),
+                );
+            }
+        }
+    }
+
+    fn use_image(m: &defnet_msgs::sensor_msgs::Image) {
+        use defnet_msgs::Encoding;
+        let _ = m.layout();
+        let _ = m.to_rgb8();
+        let _ = m.to_f32(Encoding::F32C1);
+        let _ = m.to_f32(Encoding::F32C2);
+    }
+
+    /// Seeds: random values of every message type (the interop strategies), encoded.
+    pub fn cdr_seeds(per_type: usize) -> Vec<Vec<u8>> {
+        use defnet_msgs::arbitrary as arb;
+        use proptest::strategy::{Strategy, ValueTree};
+        use proptest::test_runner::TestRunner;
+        let mut runner = TestRunner::deterministic();
+        let mut seeds = Vec::new();
+        macro_rules! seed {
+            ($($s:expr),*) => { $(
+                for _ in 0..per_type {
+                    let v = $s.new_tree(&mut runner).unwrap().current();
+                    seeds.push(v.to_cdr().unwrap());
+                }
+            )* };
+        }
+        seed!(
+            arb::time(),
+            arb::header(),
+            arb::image(),
+            arb::region_of_interest(),
+            arb::camera_info(),
+            arb::vector3(),
+            arb::point(),
+            arb::quaternion(),
+            arb::transform(),
+            arb::transform_stamped(),
+            arb::pose(),
+            arb::pose_stamped(),
+            arb::tf_message(),
+            arb::key_value(),
+            arb::diagnostic_status(),
+            arb::diagnostic_array(),
+            arb::depth_forecast()
+        );
+        seeds
+    }
+
+    /// Reads a bag the ways the tools do: `bag info`, every message, every message decoded.
+    pub fn read_bag(path: &Path) {
+        let _ = BagInfo::read(path);
+        if let Ok(r) = BagReader::open(path) {
+            for m in r.messages(MessageFilter::all()) {
+                match m {
+                    Ok(m) => decode_everything(&m.data),
+                    Err(_) => break,
+                }
+            }
+        }
+    }
+
+    /// A small bag of the bundled drive's first messages (every topic), in `compression`.
+    pub fn small_bag(path: &Path, messages: usize, compression: Compression) {
+        let r = BagReader::open(repo().join("bags/sample")).unwrap();
+        let mut w = BagWriter::create_with(
+            path,
+            BagWriterOptions {
+                compression,
+                chunk_size: 64 << 10,
+            },
+        )
+        .unwrap();
+        let mut ids = std::collections::BTreeMap::new();
+        for m in r.messages(MessageFilter::all()).take(messages) {
+            let m = m.unwrap();
+            let id = *ids
+                .entry(m.channel.topic.clone())
+                .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
+            // Keep the files small: images and flows cut to their first rows.
+            let data = if m.data.len() > 4096 {
+                let mut img: defnet_msgs::sensor_msgs::Image = m.decode().unwrap();
+                img.height = 2;
+                img.data.truncate(2 * img.step as usize);
+                img.to_cdr().unwrap()
+            } else {
+                m.data.clone()
+            };
+            w.write_cdr(id, m.log_time, m.publish_time, &data).unwrap();
+        }
+        w.finish().unwrap();
+    }
+}
+
+#[test]
+fn fuzz_cdr_decoding_of_every_message_type() {
+    let seeds = fuzz::cdr_seeds(8);
+    let mut rng = fuzz::Rng::new(14);
+    let mut h = fuzz::Harness::new("cdr");
+    for seed in &seeds {
+        h.run(seed, fuzz::decode_everything);
+        for _ in 0..120 {
+            let m = fuzz::mutate(&mut rng, seed, None);
+            h.run(&m, fuzz::decode_everything);
+        }
+    }
+    for path in regressions("cdr") {
+        h.run(&std::fs::read(&path).unwrap(), fuzz::decode_everything);
+    }
+    h.report();
+}
+
+/// Inputs kept from earlier fuzzing under `tests/regressions/<kind>/`.
+fn regressions(kind: &str) -> Vec<std::path::PathBuf> {
+    let dir = repo().join("tests/regressions").join(kind);
+    let mut v: Vec<_> = std::fs::read_dir(&dir)
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn fuzz_the_bag_reader_and_bag_info_on_mutated_bags() {
+    use defnet::bag::Compression;
+    let dir = tempfile::tempdir().unwrap();
+    let mut seeds = Vec::new();
+    for (name, c) in [
+        ("zstd.mcap", Compression::Zstd),
+        ("none.mcap", Compression::None),
+        ("lz4.mcap", Compression::Lz4),
+    ] {
+        let p = dir.path().join(name);
+        fuzz::small_bag(&p, 60, c);
+        seeds.push(std::fs::read(&p).unwrap());
+    }
+    let un = dir.path().join("unchunked.mcap");
+    unchunked_bag(&un, 20, 300);
+    seeds.push(std::fs::read(&un).unwrap());
+    let mut rng = fuzz::Rng::new(1414);
+    let mut h = fuzz::Harness::new("bag");
+    let target = dir.path().join("mutant.mcap");
+    let run = |h: &mut fuzz::Harness, bytes: &[u8]| {
+        h.run(bytes, |b| {
+            std::fs::write(&target, b).unwrap();
+            fuzz::read_bag(&target);
+        })
+    };
+    for seed in &seeds {
+        let n = seed.len();
+        for i in 0..250 {
+            // Head (header, first records), tail (summary, footer) or anywhere.
+            let focus = match i % 3 {
+                0 => Some(0..4096.min(n)),
+                1 => Some(n.saturating_sub(4096)..n),
+                _ => None,
+            };
+            let m = fuzz::mutate(&mut rng, seed, focus);
+            run(&mut h, &m);
+        }
+    }
+    // The bundled bag itself, a few times (6 MB each).
+    let sample = std::fs::read(repo().join("bags/sample/sample_0.mcap")).unwrap();
+    for _ in 0..10 {
+        let n = sample.len();
+        let m = fuzz::mutate(&mut rng, &sample, Some(n.saturating_sub(8192)..n));
+        run(&mut h, &m);
+    }
+    for path in regressions("bag") {
+        run(&mut h, &std::fs::read(&path).unwrap());
+    }
+    h.report();
+    print_peak_rss("after the bag fuzz");
+}
+
+#[test]
+fn fuzz_params_parsing() {
+    use defnet::pipeline::params::{NodeParams, ScaleParam};
+    let mut seeds: Vec<String> = ["live", "replay", "ci"]
+        .iter()
+        .map(|n| std::fs::read_to_string(repo().join(format!("launch-configs/{n}.yaml"))).unwrap())
+        .collect();
+    seeds.push(
+        "/**:\n  ros__parameters:\n    qos.depth: 3\n    limits.max_chunk_bytes: 4096\n".into(),
+    );
+    // Values most likely to break arithmetic on parameters.
+    let extremes = [
+        "0",
+        "-1",
+        "1e308",
+        "-1e308",
+        ".nan",
+        ".inf",
+        "-.inf",
+        "1e-300",
+        "18446744073709551616",
+        "9223372036854775807",
+        "\"\"",
+        "[]",
+        "{}",
+        "~",
+        "[0]",
+        "[1000000]",
+        "true",
+        "x.y",
+    ];
+    let mut rng = fuzz::Rng::new(7);
+    let mut h = fuzz::Harness::new("params");
+    let check = |b: &[u8]| {
+        let Ok(text) = std::str::from_utf8(b) else {
+            return;
+        };
+        if let Ok(p) = NodeParams::from_yaml(text) {
+            // Whatever parses, validates, and the node's arithmetic on it stays in range.
+            p.validate().unwrap();
+            let _ = std::time::Duration::from_secs_f64(p.diagnostics_period_s);
+            let _ = (p.sync_tolerance_ms * 1e6) as i64;
+            assert!(((p.diagnostics_period_s * 1e9) as u64) > 0);
+            assert!(p.camera_height_m.is_finite() || p.scale_mode != ScaleParam::CameraHeight);
+        }
+    };
+    for seed in &seeds {
+        for _ in 0..400 {
+            let m = fuzz::mutate(&mut rng, seed.as_bytes(), None);
+            h.run(&m, check);
+        }
+        // Structured: one value replaced by an extreme.
+        let lines: Vec<&str> = seed.lines().collect();
+        for _ in 0..300 {
+            let i = rng.below(lines.len());
+            let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
+            if let Some((k, _)) = l[i].split_once(':') {
+                l[i] = format!("{k}: {}", extremes[rng.below(extremes.len())]);
+            }
+            h.run(l.join("\n").as_bytes(), check);
+        }
+    }
+    for path in regressions("params") {
+        h.run(&std::fs::read(&path).unwrap(), check);
+    }
+    h.report();
+}
+
+fn print_peak_rss(when: &str) {
+    // SAFETY: plain FFI call on a zeroed rusage.
+    let kib = unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        libc::getrusage(libc::RUSAGE_SELF, &mut usage);
+        usage.ru_maxrss
+    };
+    println!(
+        "peak RSS of the test process {when}: {:.1} MiB",
+        kib as f64 / 1024.0
+    );
+    assert!(kib < 2 << 20, "{kib} KiB");
+}
