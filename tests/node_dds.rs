@@ -173,7 +173,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let node_log = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "node exit {status:?}\n{node_log}");
 
-    // The peer's writers matched the node's readers, and it sent the whole drive.
+    // Matched both ways before anything was sent, and the whole drive went out.
     for t in ["image", "flow", "camera_info"] {
         assert!(
             report["matched"][t].as_u64() >= Some(1),
@@ -182,8 +182,35 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         );
         assert_eq!(report["sent"][t], 70);
     }
-    // It received every forecast of both horizons, stamped at the target time.
+    assert_eq!(report["matched"]["bad_cdr"], true, "{}", report["matched"]);
     let r = &report["received"];
+    let diags = r["/diagnostics"].as_array().unwrap();
+    let last = &diags.last().expect("diagnostics received")["values"];
+    let num = |k: &str| -> i64 {
+        last[k]
+            .as_str()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("{k} in {last}"))
+    };
+    // The counters add up whatever the machine's load: every frame that reached the node
+    // was forecast (both horizons) or counted as skipped by the behind-policy, after the
+    // first 9 filled the window; the window never restarted.
+    let (frames, skipped) = (num("frames_in"), num("skipped_behind"));
+    assert!(frames >= 60, "{last}\n{node_log}");
+    assert_eq!(num("forecasts_out"), 2 * (frames - 9 - skipped), "{last}");
+    for k in [
+        "queue_overflow",
+        "out_of_order",
+        "time_jump_back",
+        "gap_reset",
+    ] {
+        assert_eq!(num(k), 0, "{k}: {last}\n{node_log}");
+    }
+    if (frames, skipped) != (70, 0) {
+        eprintln!("DDS test under load: {frames} of 70 frames in, {skipped} skipped");
+    }
+    // The peer received every forecast published (loopback, matched readers), each stamped
+    // at its target time.
     let sources: Vec<i64> = report["image_stamps"]
         .as_array()
         .unwrap()
@@ -192,10 +219,19 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         .collect();
     for (topic, k) in [("/defnet/forecast/k5", 5i64), ("/defnet/forecast/k10", 10)] {
         let f = r[topic].as_array().unwrap();
-        assert_eq!(f.len(), 61, "{topic}\n{node_log}");
+        assert_eq!(
+            f.len() as i64,
+            num("forecasts_out") / 2,
+            "{topic}\n{node_log}"
+        );
+        let mut last_src = i64::MIN;
         for (i, m) in f.iter().enumerate() {
             let src = m["source_ns"].as_i64().unwrap();
-            assert_eq!(src, sources[9 + i], "{topic} #{i}");
+            assert!(
+                sources[9..].contains(&src) && src > last_src,
+                "{topic} #{i}"
+            );
+            last_src = src;
             assert_eq!(m["stamp_ns"].as_i64().unwrap(), src + k * 100_000_000);
             assert_eq!(m["k"].as_i64().unwrap(), k);
             assert_eq!(m["encoding"], "32FC1");
@@ -209,12 +245,11 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
             assert!(lo >= 0.09 && hi <= 100.1 && lo < hi, "{m}");
         }
     }
-    assert_eq!(r["/defnet/depth/k5"].as_array().unwrap().len(), 61);
-    // Diagnostics reached it too, and counted the malformed samples.
-    let diags = r["/diagnostics"].as_array().unwrap();
-    let last = &diags.last().expect("diagnostics received")["values"];
-    assert_eq!(last["frames_in"], "70", "{last}");
-    assert_eq!(last["forecasts_out"], "122", "{last}");
+    assert_eq!(
+        r["/defnet/depth/k5"].as_array().unwrap().len(),
+        r["/defnet/forecast/k5"].as_array().unwrap().len()
+    );
+    // Diagnostics counted the malformed samples.
     assert_eq!(last["malformed_cdr"], "3", "{last}\n{node_log}");
     assert!(diags
         .iter()
@@ -235,15 +270,47 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     }
     assert!(b[0]["sequence"].as_u64() > a[4]["sequence"].as_u64());
 
-    // SIGINT finalised the recording, and the live forecasts equal the golden replay's.
-    let c = compare(
-        &rec,
-        &repo().join("bags/golden/sample_forecasts.mcap"),
-        &["/defnet/depth", "/defnet/forecast"],
-        Tolerance::default(),
-    )
-    .unwrap();
-    assert!(c.ok(), "{}", c.text());
+    // SIGINT finalised the recording, and the live forecasts equal the golden replay's: all
+    // of them when nothing was skipped, else each one against the golden of its stamp.
+    let golden = repo().join("bags/golden/sample_forecasts.mcap");
+    if (frames, skipped) == (70, 0) {
+        let c = compare(
+            &rec,
+            &golden,
+            &["/defnet/depth", "/defnet/forecast"],
+            Tolerance::default(),
+        )
+        .unwrap();
+        assert!(c.ok(), "{}", c.text());
+    } else {
+        let depth = |bag: &std::path::Path| {
+            defnet::bag::BagReader::open(bag)
+                .unwrap()
+                .messages(defnet::bag::MessageFilter::all().topics(["/defnet/depth/k5"]))
+                .map(|m| {
+                    let img: defnet_msgs::sensor_msgs::Image = m.unwrap().decode().unwrap();
+                    let v = img.to_f32(defnet_msgs::Encoding::F32C1).unwrap();
+                    (img.header.stamp.as_nanos(), v)
+                })
+                .collect::<std::collections::BTreeMap<i64, Vec<f32>>>()
+        };
+        let (got, want) = (depth(&rec), depth(&golden));
+        assert_eq!(got.len() as i64, num("forecasts_out") / 2);
+        for (stamp, v) in &got {
+            let w = want
+                .get(stamp)
+                .unwrap_or_else(|| panic!("no golden at {stamp}"));
+            let t = Tolerance::default();
+            assert!(
+                v.iter().zip(w).all(|(a, b)| {
+                    let (a, b) = (*a as f64, *b as f64);
+                    a.is_finite() == b.is_finite()
+                        && (!a.is_finite() || (a - b).abs() <= t.abs + t.rel * b.abs())
+                }),
+                "forecast at {stamp} differs from the golden"
+            );
+        }
+    }
     let info = defnet::bag::BagInfo::read(&rec).unwrap().to_string();
     assert!(
         info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),

@@ -206,21 +206,43 @@ def serve(args):
                                  scale_mode=int(s.scale_mode), model_id=s.model_id)
                 received[name].append(entry)
 
-    # Wait for defnet's readers to match our writers.
-    t0 = time.time()
-    while time.time() - t0 < args.wait:
-        if all(len(w.get_matched_subscriptions()) > 0 for w in (w_img, w_flow, w_info)):
-            break
-        time.sleep(0.1)
+    # Wait for matching in both directions: defnet's readers to our writers, and defnet's
+    # writers to our readers (so that no forecast is published before we listen).
+    def wait_matched(check):
+        t0 = time.time()
+        while time.time() - t0 < args.wait and not check():
+            time.sleep(0.05)
+        return check()
+
+    wait_matched(lambda: all(len(w.get_matched_subscriptions()) > 0
+                             for w in (w_img, w_flow, w_info)))
+    wait_matched(lambda: all(len(r.get_matched_publications()) > 0 for r in readers.values()))
     matched = {n: len(w.get_matched_subscriptions()) for n, w in
                (("image", w_img), ("flow", w_flow), ("camera_info", w_info))}
-    time.sleep(0.5)
+    matched["outputs"] = {n: len(r.get_matched_publications()) for n, r in readers.items()}
+    # Each side reports only its own view of a match: the node's diagnostics reaching us
+    # proves that its writers know our readers too.
+    diagnostics = received["/diagnostics"]
+    matched["data_back"] = wait_matched(lambda: (poll(), len(diagnostics) > 0)[1])
     if args.bad_cdr:
         w_bad = DataWriter(dp, Topic(dp, "rt/camera/image_raw", NotAnImage), qos=sensor)
-        time.sleep(1.0)
-        for i in range(args.bad_cdr):
-            w_bad.write(NotAnImage(height=7))
-            time.sleep(0.05)
+        matched["bad_cdr"] = wait_matched(lambda: len(w_bad.get_matched_subscriptions()) > 0)
+
+        def counted():
+            poll()
+            return int(diagnostics[-1]["values"].get("malformed_cdr", "0")) if diagnostics else 0
+
+        # Best effort keeps nothing to resend: until the node has counted all of them (its
+        # reader may learn of this writer after we learn of its reader), send what is missing.
+        t0 = time.time()
+        while counted() < args.bad_cdr and time.time() - t0 < args.wait:
+            for i in range(args.bad_cdr - counted()):
+                w_bad.write(NotAnImage(height=7))
+                time.sleep(0.05)
+            t1 = time.time()
+            while counted() < args.bad_cdr and time.time() - t1 < 3.0:
+                time.sleep(0.1)
+        matched["bad_cdr_counted"] = counted()
     msgs = read_bag(args.bag)
     # Like a camera driver that was already running: one camera_info before the drive, so
     # that the first frame does not race its own camera_info (separate DDS topics keep no
