@@ -63,6 +63,8 @@ fn zeros_bomb(gib: u64) -> Vec<u8> {
 
 /// Peak resident memory (KiB) of `defnet ARGS` as a child process, with its exit status and
 /// stderr.
+// The child is reaped by wait4 (for its rusage), not by Child::wait.
+#[allow(clippy::zombie_processes)]
 fn run_measured(args: &[&str]) -> (i64, i32, String) {
     let child = defnet()
         .args(args)
@@ -263,7 +265,8 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
     use defnet_msgs::image::Encoding;
     use defnet_msgs::sensor_msgs::IMAGE;
     let dir = tempfile::tempdir().unwrap();
-    let cases: [(&str, Box<dyn Fn(i64) -> defnet_msgs::sensor_msgs::Image>); 3] = [
+    type Make = Box<dyn Fn(i64) -> defnet_msgs::sensor_msgs::Image>;
+    let cases: [(&str, Make); 3] = [
         (
             "/camera/depth_gt",
             Box::new(|t| {
