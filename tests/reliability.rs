@@ -852,3 +852,45 @@ fn print_peak_rss(when: &str) {
     );
     assert!(kib < 2 << 20, "{kib} KiB");
 }
+
+#[test]
+fn messages_held_for_ordering_stay_within_the_chunk_budget() {
+    use defnet::bag::{BagWriter, BagWriterOptions, QosProfile};
+    // 100 messages of 10 KB, all logged at the same time: no chunk start ever passes them,
+    // so before they were all held until the end of the file.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("same_time.mcap");
+    let mut w = BagWriter::create_with(
+        &path,
+        BagWriterOptions {
+            chunk_size: 16 << 10,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let t = w
+        .add_topic(
+            "/camera/image_raw",
+            &defnet_msgs::sensor_msgs::IMAGE,
+            QosProfile::sensor_data(),
+        )
+        .unwrap();
+    for i in 0..100 {
+        w.write(t, 5, &rgb(60, 56, i)).unwrap();
+    }
+    w.finish().unwrap();
+    let limits = ReaderLimits {
+        max_chunk_bytes: 64 << 10,
+    };
+    let reader = BagReader::open(&path).unwrap().with_limits(limits);
+    let mut messages = reader.messages(MessageFilter::all());
+    let (mut n, mut peak) = (0, 0);
+    while let Some(m) = messages.next() {
+        m.unwrap();
+        n += 1;
+        peak = peak.max(messages.buffered().1);
+    }
+    assert_eq!(n, 100);
+    // The budget plus at most one chunk's messages.
+    assert!(peak <= (64 << 10) + (32 << 10), "{peak} bytes buffered");
+}
