@@ -4,11 +4,14 @@
 mod common;
 
 use common::defnet;
+use defnet::bag::{BagReader, MessageFilter};
 use defnet::model::config::ModelConfig;
 use defnet::model::nets::{normalise, DeFNet, Oracle};
 use defnet::model::pose::{Pcab, PoseNet, PoseNetOptions};
 use defnet::model::train::{copy_matching, load_checkpoint, pose_widths, PoseSource};
 use defnet::synth::{write_sequence, SynthParams};
+use defnet::topics;
+use defnet_msgs::tf2_msgs::TFMessage;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
@@ -193,17 +196,36 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         .lines()
         .find(|l| l.starts_with("Learned pose net against /tf"))
         .unwrap_or_else(|| panic!("no pose check in {text}"));
-    let cos: f64 = line
-        .split("direction cos ")
+    // Every consecutive frame pair in which /tf moved the camera more than 5 cm is compared
+    // (counted here from the bag's own /tf).
+    let pairs: usize = line
+        .split(" on ")
         .nth(1)
-        .and_then(|r| r.split(',').next())
+        .and_then(|r| r.split(' ').next())
         .and_then(|v| v.trim().parse().ok())
         .unwrap_or_else(|| panic!("{line}"));
-    assert!((-1.0..=1.0).contains(&cos), "{line}");
+    let mut positions = Vec::new();
+    for m in BagReader::open(&bag)
+        .unwrap()
+        .messages(MessageFilter::all().topics([topics::TF]))
+    {
+        let tf: TFMessage = m.unwrap().decode().unwrap();
+        let t = tf.transforms[0].transform.translation;
+        positions.push([t.x, t.y, t.z]);
+    }
+    let moving = positions
+        .windows(2)
+        .filter(|w| {
+            let d: f64 = (0..3).map(|i| (w[1][i] - w[0][i]).powi(2)).sum();
+            d.sqrt() > 0.05
+        })
+        .count();
+    assert!(moving > 0);
+    assert_eq!(pairs, moving, "{line}");
     let t: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(
-        t["metric"]["k5"]["defnet"]["abs_rel"]
+        t["table"]["metric"]["k5"]["defnet"]["abs_rel"]
             .as_f64()
             .is_some_and(f64::is_finite),
         "{t}"

@@ -143,8 +143,13 @@ fn train_without_depth_labels_then_eval() {
         text.contains("| defnet |") && text.contains("| copy_last |"),
         "{text}"
     );
-    let table: serde_json::Value =
+    let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let table = &doc["table"];
+    // Per-scene AbsRel beside the table: one scene here.
+    assert!(doc["scenes"]["metric/k5/defnet"]["seq_0000"]
+        .as_f64()
+        .is_some_and(f64::is_finite));
     for scale in ["median", "metric"] {
         for method in ["defnet", "copy_last", "oracle", "cv_warp"] {
             let m = &table[scale]["k5"][method];
@@ -160,8 +165,52 @@ fn train_without_depth_labels_then_eval() {
         std::fs::read_dir(&viz).unwrap().count() > 0,
         "no PNG strips"
     );
-    // Median scaling cannot make the oracle worse than its metric-scale self by much, and a1 is a fraction.
-    assert!((0.0..=1.0).contains(&table["median"]["k5"]["oracle"]["a1"].as_f64().unwrap()));
+    // The Oracle on the current frame (k0) and the ground-truth headroom rows are there.
+    assert!(table["metric"]["k0"]["oracle"]["abs_rel"]
+        .as_f64()
+        .is_some_and(f64::is_finite));
+    // Copying the true depth of frame t is exact at k = 0 and not at k = 5.
+    let gt_copy = table["metric"]["k5"]["ref_gt_copy_last"]["abs_rel"]
+        .as_f64()
+        .unwrap();
+    assert!(gt_copy > 0.0 && gt_copy.is_finite(), "{gt_copy}");
+    assert!(doc["planner"]["k5/defnet"]["forecasts"].as_u64().unwrap() > 0);
+}
+
+/// The shipped default weights beat Copy-Last on the bundled drive at both horizons, in
+/// metric and in median scale (one evaluation pass over `bags/sample`, which the shipped
+/// weights never trained on: scene seed 0 is not in their dataset).
+#[test]
+fn shipped_weights_beat_copy_last_on_the_bundled_drive() {
+    let root = common::repo();
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("eval.json");
+    let out = defnet()
+        .args(["eval", "--data"])
+        .arg(root.join("bags/sample"))
+        .arg("--weights")
+        .arg(root.join("models"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for scale in ["metric", "median"] {
+        for k in ["k5", "k10"] {
+            let get = |m: &str| doc["table"][scale][k][m]["abs_rel"].as_f64().unwrap();
+            let (defnet, copy) = (get("defnet"), get("copy_last"));
+            assert!(
+                defnet < copy,
+                "{scale} {k}: DeFNet {defnet} vs Copy-Last {copy}"
+            );
+        }
+    }
 }
 
 #[test]

@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use defnet::bag::BagInfo;
 use defnet::synth::{self, SynthParams};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -319,6 +320,9 @@ struct EvalArgs {
     /// Camera height, metres: the metric scale of learned-pose models.
     #[arg(long, default_value_t = defnet::model::eval::SYNTH_CAMERA_HEIGHT)]
     camera_height: f64,
+    /// Which split of a dataset with a manifest: choose settings on `val`, read `test` once.
+    #[arg(long, default_value = "test")]
+    split: String,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -335,15 +339,24 @@ fn eval(args: EvalArgs) -> Result<()> {
         })
         .collect();
     forecasters.sort();
-    let (table, images) = defnet::model::eval::evaluate(
+    let ev = defnet::model::eval::evaluate(
         &args.data,
         &oracle,
         &forecasters,
         args.viz.as_deref(),
         args.camera_height,
+        &args.split,
     )?;
-    println!("{} test forecasts from {}", images, args.data.display());
-    print!("{}", defnet::model::eval::markdown(&table));
+    let table = &ev.table;
+    println!(
+        "{} {} forecasts from {}",
+        ev.images,
+        args.split,
+        args.data.display()
+    );
+    print!("{}", defnet::model::eval::markdown(table));
+    print!("{}", defnet::model::eval::scene_markdown(&ev.scenes));
+    print!("{}", defnet::model::eval::planner_markdown(&ev.planner));
     if let Some(p) = defnet::model::eval::pose_check(&args.data, &oracle)? {
         println!(
             "\nLearned pose net against /tf on {} test frame pairs: translation direction cos {:.3}, \
@@ -352,7 +365,19 @@ fn eval(args: EvalArgs) -> Result<()> {
         );
     }
     if let Some(path) = args.json {
-        std::fs::write(&path, serde_json::to_string_pretty(&table)?)?;
+        let scenes: BTreeMap<String, &BTreeMap<String, f64>> = ev
+            .scenes
+            .iter()
+            .map(|((s, k, m), v)| (format!("{s}/{k}/{m}"), v))
+            .collect();
+        std::fs::write(
+            &path,
+            serde_json::to_string_pretty(&serde_json::json!({
+                "table": table,
+                "scenes": scenes,
+                "planner": ev.planner.iter().map(|((k, m), p)| (format!("{k}/{m}"), p)).collect::<BTreeMap<_, _>>(),
+            }))?,
+        )?;
     }
     Ok(())
 }
@@ -436,6 +461,18 @@ struct TrainArgs {
     /// (monodepth2: 0.01).
     #[arg(long, default_value_t = defnet::model::train::DEFAULT_POSE_TRANSLATION_SCALE)]
     pose_translation_scale: f64,
+    /// Weight of the flow-consistency term (the static-scene flow of the predicted depth and
+    /// ego-motion against the input flow; 0 turns it off).
+    #[arg(long, default_value_t = defnet::model::train::DEFAULT_FLOW_CONSISTENCY)]
+    flow_consistency: f64,
+    /// Weight of the prior that pulls the mean disparity logit towards that of 10 m (keeps
+    /// the sigmoid out of saturation early on; 0 turns it off).
+    #[arg(long, default_value_t = defnet::model::train::DEFAULT_PRIOR_WEIGHT)]
+    prior_weight: f64,
+    /// Forecast stage: weight of Eq. 2 as a dense loss (forecast features against the frozen
+    /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
+    #[arg(long, default_value_t = defnet::model::train::DEFAULT_FEATURE_LOSS)]
+    feature_loss: f64,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -487,8 +524,11 @@ fn train(args: TrainArgs) -> Result<()> {
         o.use_flow = !args.no_flow;
         o.automask = !args.no_automask;
         o.flow_noise = args.flow_noise;
+        o.flow_consistency = args.flow_consistency;
+        o.prior_weight = args.prior_weight;
         if o.stage != Stage::Oracle {
             o.distill = args.distill;
+            o.feature_loss = args.feature_loss;
         } else {
             o.init = args.init.clone();
             o.pose_flow = !args.no_pose_flow;
@@ -617,6 +657,10 @@ struct SynthArgs {
     /// Drive without stops.
     #[arg(long)]
     no_stops: bool,
+    /// Datasets: render only the scenes of this split (train, val or test), with the names
+    /// and splits they have in the full dataset (e.g. its test scenes at another size).
+    #[arg(long)]
+    split: Option<String>,
 }
 
 fn synth(args: SynthArgs) -> Result<()> {
@@ -661,7 +705,14 @@ fn synth(args: SynthArgs) -> Result<()> {
             "sequence written"
         );
     } else {
-        let m = synth::write_dataset(&params, args.seed, args.sequences, &args.out, || bar.inc(1))?;
+        let m = synth::dataset::write_dataset_split(
+            &params,
+            args.seed,
+            args.sequences,
+            &args.out,
+            args.split.as_deref(),
+            || bar.inc(1),
+        )?;
         bar.finish_and_clear();
         let count = |s: &str| m.sequences.iter().filter(|q| q.split == s).count();
         tracing::info!(

@@ -21,6 +21,10 @@ pub struct ModelConfig {
     pub width: i64,
     /// Channels of the RGB encoder's levels (level l at 1/2^(l+1) resolution).
     pub rgb_channels: Vec<i64>,
+    /// Residual blocks (two 3x3 convs and a skip, as ResNet's basic block) after each level's
+    /// strided conv in the tiny preset's RGB encoder. Files from before it existed had none.
+    #[serde(default)]
+    pub encoder_blocks: usize,
     /// Channels of the flow encoder's levels.
     pub flow_channels: Vec<i64>,
     /// Hidden channels of the recurrent forecasting cells per level.
@@ -37,6 +41,24 @@ pub struct ModelConfig {
     pub max_depth: f64,
     /// Local correlation radius of the flow decoder, feature pixels.
     pub correlation_radius: i64,
+    /// Warp-then-refine in the RGB forecasting block: per level, coarse to fine, a
+    /// displacement field (initialised to zero, so the start is still Copy-Last) predicted
+    /// from the recurrent state moves frame t's features before the projection. Files from
+    /// before it existed had none.
+    #[serde(default)]
+    pub warp_refine: bool,
+    /// Metric depth at or beyond this is published as +inf (REP 118: nothing within range),
+    /// metres: at 64x128 and driving speeds, parallax beyond it is below a pixel over the
+    /// window, so the depth net cannot tell such a surface from the sky.
+    #[serde(default = "default_far_depth")]
+    pub far_depth: f64,
+}
+
+/// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
+pub const DEFAULT_FAR_DEPTH: f64 = 80.0;
+
+fn default_far_depth() -> f64 {
+    DEFAULT_FAR_DEPTH
 }
 
 impl ModelConfig {
@@ -45,7 +67,8 @@ impl ModelConfig {
             preset: Preset::Tiny,
             height: 64,
             width: 128,
-            rgb_channels: vec![16, 24, 32, 48],
+            rgb_channels: vec![16, 32, 48, 64],
+            encoder_blocks: 2,
             flow_channels: vec![8, 12, 16, 24],
             hidden_channels: vec![16, 24, 32, 48],
             decoder_channels: vec![16, 24, 32, 48],
@@ -55,6 +78,8 @@ impl ModelConfig {
             min_depth: 0.1,
             max_depth: 100.0,
             correlation_radius: 1,
+            warp_refine: true,
+            far_depth: DEFAULT_FAR_DEPTH,
         }
     }
 
@@ -67,6 +92,7 @@ impl ModelConfig {
             height: 512,
             width: 1024,
             rgb_channels: super::resnext::CHANNELS.to_vec(),
+            encoder_blocks: 0,
             flow_channels: vec![16, 32, 64, 96, 128],
             hidden_channels: vec![32, 64, 96, 128, 128],
             decoder_channels: vec![16, 32, 64, 128, 256],
@@ -76,6 +102,8 @@ impl ModelConfig {
             min_depth: 0.1,
             max_depth: 100.0,
             correlation_radius: 3,
+            warp_refine: true,
+            far_depth: DEFAULT_FAR_DEPTH,
         }
     }
 

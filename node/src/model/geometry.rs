@@ -174,6 +174,24 @@ pub fn inverse_warp(
     (warped, valid)
 }
 
+/// The optical flow a static scene would show: where each target pixel (at its depth) lands
+/// in a second camera `T_other_target`, minus where it is. Depth B x 1 x H x W (metres or any
+/// unit shared with the translation), K B x 3 x 3; returns B x 2 x H x W pixels, the project's
+/// flow convention (on the target's grid, pointing into the other frame).
+pub fn rigid_flow(target_depth: &Tensor, t_other_target: &Tensor, k: &Tensor) -> Tensor {
+    let (b, h, w) = (
+        target_depth.size()[0],
+        target_depth.size()[2],
+        target_depth.size()[3],
+    );
+    let points = backproject(target_depth, &k.inverse());
+    let cam = t_other_target.matmul(&points).narrow(1, 0, 3);
+    let pix = k.matmul(&cam);
+    let uv = pix.narrow(1, 0, 2) / pix.narrow(1, 2, 1).clamp_min(1e-3);
+    let grid = pixel_grid(h, w, target_depth.kind(), target_depth.device()).narrow(0, 0, 2);
+    (uv - grid.unsqueeze(0)).view([b, 2, h, w])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -277,5 +295,37 @@ mod tests {
         assert!((k2.double_value(&[0, 0, 2]) - 31.5).abs() < 1e-6);
         assert!((k2.double_value(&[0, 1, 2]) - 15.5).abs() < 1e-6);
         assert_eq!(k2.double_value(&[0, 2, 2]), 1.0);
+    }
+
+    #[test]
+    fn rigid_flow_of_a_plane_is_f_t_over_z_and_infinity_has_rotation_only_flow() {
+        let (h, w) = (6i64, 10i64);
+        let kk = k(20.0, 4.5, 2.5);
+        let (z, tx) = (10.0f64, 1.5f32);
+        let depth = Tensor::full([1, 1, h, w], z, (Kind::Float, tch::Device::Cpu));
+        let t_ot = transform_from_parameters(
+            &t(&[0.0, 0.0, 0.0], &[1, 3]),
+            &t(&[tx, 0.0, 0.0], &[1, 3]),
+            false,
+        );
+        let f = rigid_flow(&depth, &t_ot, &kk);
+        assert_eq!(f.size(), vec![1, 2, h, w]);
+        assert!(max_abs(&(f.select(1, 0) - 3.0)) < 1e-4);
+        assert!(max_abs(&f.select(1, 1)) < 1e-4);
+        // Far away a translation shows no parallax: the flow is the rotation's alone.
+        let far = Tensor::full([1, 1, h, w], 1e6, (Kind::Float, tch::Device::Cpu));
+        let rot = transform_from_parameters(
+            &t(&[0.0, 0.02, 0.0], &[1, 3]),
+            &t(&[0.0, 0.0, 0.0], &[1, 3]),
+            false,
+        );
+        let moved = transform_from_parameters(
+            &t(&[0.0, 0.02, 0.0], &[1, 3]),
+            &t(&[0.3, 0.0, 1.0], &[1, 3]),
+            false,
+        );
+        let (a, b) = (rigid_flow(&far, &rot, &kk), rigid_flow(&far, &moved, &kk));
+        assert!(max_abs(&(a - &b)) < 1e-3);
+        assert!(max_abs(&b) > 0.3);
     }
 }

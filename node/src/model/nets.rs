@@ -47,36 +47,56 @@ fn resize(x: &Tensor, h: i64, w: i64) -> Tensor {
     x.upsample_bilinear2d([h, w], false, None, None)
 }
 
-/// Strided conv pyramid: level l halves the resolution of level l-1.
+/// Strided conv pyramid: level l halves the resolution of level l-1, optionally followed by
+/// residual blocks (deeper features and a wider receptive field for little compute).
 #[derive(Debug)]
 pub struct PyramidEncoder {
     levels: Vec<(nn::Conv2D, nn::Conv2D)>,
+    blocks: Vec<Vec<(nn::Conv2D, nn::Conv2D)>>,
 }
 
 impl PyramidEncoder {
     pub fn new(p: nn::Path, input: i64, channels: &[i64]) -> Self {
+        Self::with_blocks(p, input, channels, 0)
+    }
+
+    /// With `blocks` residual blocks per level.
+    pub fn with_blocks(p: nn::Path, input: i64, channels: &[i64], blocks: usize) -> Self {
         let mut cin = input;
-        let levels = channels
-            .iter()
-            .enumerate()
-            .map(|(l, &c)| {
-                let block = (
-                    conv(&p / format!("l{l}a"), cin, c, 3, 2),
-                    conv(&p / format!("l{l}b"), c, c, 3, 1),
-                );
-                cin = c;
-                block
-            })
-            .collect();
-        PyramidEncoder { levels }
+        let mut levels = Vec::new();
+        let mut res = Vec::new();
+        for (l, &c) in channels.iter().enumerate() {
+            levels.push((
+                conv(&p / format!("l{l}a"), cin, c, 3, 2),
+                conv(&p / format!("l{l}b"), c, c, 3, 1),
+            ));
+            res.push(
+                (0..blocks)
+                    .map(|i| {
+                        (
+                            conv(&p / format!("l{l}r{i}a"), c, c, 3, 1),
+                            conv(&p / format!("l{l}r{i}b"), c, c, 3, 1),
+                        )
+                    })
+                    .collect(),
+            );
+            cin = c;
+        }
+        PyramidEncoder {
+            levels,
+            blocks: res,
+        }
     }
 
     /// Features of every level of one frame: B x C_l x H/2^(l+1) x W/2^(l+1).
     pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
         let mut out = Vec::with_capacity(self.levels.len());
         let mut h = x.shallow_clone();
-        for (a, b) in &self.levels {
+        for ((a, b), blocks) in self.levels.iter().zip(&self.blocks) {
             h = b.forward(&a.forward(&h).elu()).elu();
+            for (ra, rb) in blocks {
+                h = (rb.forward(&ra.forward(&h).elu()) + &h).elu();
+            }
             out.push(h.shallow_clone());
         }
         out
@@ -130,6 +150,21 @@ pub fn logit_to_depth(logit: &Tensor, min_depth: f64, max_depth: f64) -> Tensor 
     (logit.sigmoid() * (max_disp - min_disp) + min_disp).reciprocal()
 }
 
+/// Metric depth with every value at or beyond `far` (metres) set to +inf, REP 118's "no
+/// return within range": what the node publishes and what evaluation scores.
+pub fn far_to_infinity(depth: &Tensor, far: f64) -> Tensor {
+    depth.where_self(&depth.lt(far), &depth.full_like(f64::INFINITY))
+}
+
+/// [`far_to_infinity`] on a buffer.
+pub fn far_to_infinity_slice(depth: &mut [f32], far: f64) {
+    for d in depth.iter_mut() {
+        if *d as f64 >= far {
+            *d = f32::INFINITY;
+        }
+    }
+}
+
 /// The RGB encoder of a preset.
 #[derive(Debug)]
 pub enum RgbEncoder {
@@ -142,7 +177,12 @@ pub enum RgbEncoder {
 impl RgbEncoder {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> Self {
         match cfg.preset {
-            Preset::Tiny => RgbEncoder::Pyramid(PyramidEncoder::new(p, 3, &cfg.rgb_channels)),
+            Preset::Tiny => RgbEncoder::Pyramid(PyramidEncoder::with_blocks(
+                p,
+                3,
+                &cfg.rgb_channels,
+                cfg.encoder_blocks,
+            )),
             Preset::Paper => {
                 assert_eq!(cfg.rgb_channels, resnext::CHANNELS, "paper preset channels");
                 RgbEncoder::ResNeXt(Box::new(ResNeXt50::new(p, 3)))
@@ -267,11 +307,20 @@ pub struct RgbForecaster {
     reduce: Vec<nn::Conv2D>,
     cells: Vec<ConvGru>,
     project: Vec<nn::Conv2D>,
+    /// Warp-then-refine: per level a zero-initialised conv from the hidden state (and the
+    /// upsampled coarser displacement) to a residual displacement, pixels of that level.
+    displace: Option<Vec<nn::Conv2D>>,
     hidden: Vec<i64>,
 }
 
 impl RgbForecaster {
     pub fn new(p: nn::Path, feat: &[i64], hidden: &[i64]) -> Self {
+        Self::with_warp(p, feat, hidden, false)
+    }
+
+    /// With `warp_refine`, frame t's features are moved by a forecast displacement field
+    /// before the projection (F2M's warp-then-refine).
+    pub fn with_warp(p: nn::Path, feat: &[i64], hidden: &[i64], warp_refine: bool) -> Self {
         let n = feat.len();
         let mut reduce = Vec::new();
         let mut cells = Vec::new();
@@ -302,10 +351,16 @@ impl RgbForecaster {
             });
             project.push(proj);
         }
+        let displace = warp_refine.then(|| {
+            (0..n)
+                .map(|l| zero_conv(&p / format!("displace{l}"), hidden[l] + 2, 2, 3))
+                .collect()
+        });
         RgbForecaster {
             reduce,
             cells,
             project,
+            displace,
             hidden: hidden.to_vec(),
         }
     }
@@ -330,15 +385,34 @@ impl RgbForecaster {
                 hidden[l] = Some(self.cells[l].step(&x, &h));
             }
         }
-        (0..n)
-            .map(|l| {
-                let h = hidden[l]
-                    .as_ref()
-                    .map(|h| h.shallow_clone())
-                    .unwrap_or_else(|| last[l].zeros_like());
-                self.project[l].forward(&Tensor::cat(&[&h, &last[l]], 1))
-            })
-            .collect()
+        let h_of = |l: usize| {
+            hidden[l]
+                .as_ref()
+                .map(|h| h.shallow_clone())
+                .unwrap_or_else(|| last[l].zeros_like())
+        };
+        let Some(displace) = &self.displace else {
+            return (0..n)
+                .map(|l| self.project[l].forward(&Tensor::cat(&[&h_of(l), &last[l]], 1)))
+                .collect();
+        };
+        // Coarse to fine: each level refines the upsampled (and doubled) coarser field.
+        let mut out: Vec<Tensor> = Vec::with_capacity(n);
+        let mut field: Option<Tensor> = None;
+        for l in (0..n).rev() {
+            let s = last[l].size();
+            let up = match &field {
+                Some(f) => resize(f, s[2], s[3]) * 2.0,
+                None => Tensor::zeros([s[0], 2, s[2], s[3]], (last[l].kind(), last[l].device())),
+            };
+            let h = h_of(l);
+            let d = &up + displace[l].forward(&Tensor::cat(&[&h, &up], 1));
+            let moved = warp_features(&last[l], &d);
+            out.push(self.project[l].forward(&Tensor::cat(&[&h, &moved], 1)));
+            field = Some(d);
+        }
+        out.reverse();
+        out
     }
 }
 
@@ -503,16 +577,19 @@ pub struct ForecastOutput {
     pub logit: Tensor,
     /// Forecast flow, B x 2 x H x W (pixels).
     pub flow: Tensor,
+    /// Forecast RGB features of every level (what Eq. 2 of the paper regresses).
+    pub features: Vec<Tensor>,
 }
 
 impl DeFNet {
     pub fn new(p: &nn::Path, cfg: &ModelConfig, use_flow: bool) -> Self {
         DeFNet {
             flow_encoder: PyramidEncoder::new(p / "flow_encoder", 2, &cfg.flow_channels),
-            rgb_forecaster: RgbForecaster::new(
+            rgb_forecaster: RgbForecaster::with_warp(
                 p / "rgb_forecaster",
                 &cfg.rgb_channels,
                 &cfg.hidden_channels,
+                cfg.warp_refine,
             ),
             flow_forecaster: FlowForecaster::new(p / "flow_forecaster", &cfg.flow_channels),
             depth_decoder: DepthDecoder::new(
@@ -552,6 +629,7 @@ impl DeFNet {
             return ForecastOutput {
                 logit: logit.shallow_clone(),
                 flow: Tensor::zeros([s[0], 2, s[2], s[3]], (logit.kind(), logit.device())),
+                features: feats,
             };
         }
         let flow_feats = self.flow_forecaster.forward(flow);
@@ -562,6 +640,10 @@ impl DeFNet {
             + self
                 .fusion
                 .forward(&Tensor::cat(&[standardise(&logit), standardise(&flow)], 1));
-        ForecastOutput { logit: fused, flow }
+        ForecastOutput {
+            logit: fused,
+            flow,
+            features: feats,
+        }
     }
 }

@@ -4,6 +4,7 @@
 
 use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
+use super::geometry::rigid_flow;
 use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
 use super::pose::{PoseNet, PoseNetOptions};
@@ -103,6 +104,11 @@ pub struct TrainOptions {
     /// free), dragged the whole depth there.
     #[serde(default)]
     pub prior_depth: Option<f64>,
+    /// Weight of that prior (files from before it existed: 1e-2). The mean logit of a scene
+    /// whose sky is far lies well below that of 10 m, so once the flow-consistency term
+    /// places the sky, the prior fights it.
+    #[serde(default = "default_prior_weight")]
+    pub prior_weight: f64,
     /// Oracle stage: start from the weights in this file (every variable whose name and shape
     /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
     /// fine-tune the shipped Oracle on drives of your own.
@@ -116,9 +122,38 @@ pub struct TrainOptions {
     /// flow the node consumes anyway). Files from before it existed had no flow input.
     #[serde(default)]
     pub pose_flow: bool,
+    /// Weight of the flow-consistency term: the robust distance (pixels) between the flow
+    /// that the predicted depth and the view synthesis' ego-motion imply for a static scene
+    /// and the input optical flow of the target to its next frame (GeoNet's and DF-Net's
+    /// cross-task consistency). Flow is an input of the node, never a depth label; it gives
+    /// depth a signal where the photometric loss has none (textureless sky and road).
+    #[serde(default)]
+    pub flow_consistency: f64,
+    /// Forecast stage: weight of the paper's Eq. 2 as a dense loss, the L1 distance per
+    /// pyramid level between the forecast features and the frozen Oracle encoder's features
+    /// of the observed frame t+k (self-supervised like the distillation).
+    #[serde(default)]
+    pub feature_loss: f64,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
+
+/// Default of [`TrainOptions::flow_consistency`].
+pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.0;
+
+/// Default of [`TrainOptions::feature_loss`].
+pub const DEFAULT_FEATURE_LOSS: f64 = 0.0;
+
+/// Scale of the flow-consistency term's robust penalty, pixels: `s ln(1 + e / s)` is L1 for
+/// small errors and grows only logarithmically for the flow of moving vehicles.
+const FLOW_ROBUST_SCALE: f64 = 1.0;
+
+fn default_prior_weight() -> f64 {
+    DEFAULT_PRIOR_WEIGHT
+}
+
+/// Default of [`TrainOptions::prior_weight`].
+pub const DEFAULT_PRIOR_WEIGHT: f64 = 1e-2;
 
 /// Default of [`TrainOptions::prior_depth`], metres: a typical depth of a driving scene.
 pub const DEFAULT_PRIOR_DEPTH: f64 = 10.0;
@@ -149,9 +184,16 @@ impl TrainOptions {
             pose_source: PoseSource::Odometry,
             pcab: true,
             prior_depth: Some(DEFAULT_PRIOR_DEPTH),
+            prior_weight: DEFAULT_PRIOR_WEIGHT,
             init: None,
             pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
             pose_flow: true,
+            flow_consistency: DEFAULT_FLOW_CONSISTENCY,
+            feature_loss: if stage_is_forecast {
+                DEFAULT_FEATURE_LOSS
+            } else {
+                0.0
+            },
             resume: false,
         }
     }
@@ -177,6 +219,9 @@ pub struct LogLine {
     pub photometric: f64,
     pub smoothness: f64,
     pub automask_kept: f64,
+    /// Flow-consistency error (robust, pixels); 0 when the term is off.
+    #[serde(default)]
+    pub flow_consistency: f64,
 }
 
 /// A batch of CPU tensors on the training device.
@@ -193,7 +238,7 @@ fn view_synthesis_loss(
     cfg: &ModelConfig,
     device: tch::Device,
     pose: Option<(&PoseNet, bool)>,
-) -> (Tensor, [f64; 3]) {
+) -> (Tensor, [f64; 4]) {
     let target = stack(
         &batch
             .iter()
@@ -293,15 +338,46 @@ fn view_synthesis_loss(
     let prior = opt
         .prior_depth
         .map_or(0.0, |d| depth_to_logit(d, cfg.min_depth, cfg.max_depth));
-    let reg = (logit.mean(Kind::Float) - prior).square() * 1e-2;
+    let reg = (logit.mean(Kind::Float) - prior).square() * opt.prior_weight;
     let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
     if let Some(pc) = pc {
         loss += pc * opt.weights.pose_consistency;
     }
+    let mut flow_err = 0.0;
+    if opt.flow_consistency > 0.0 {
+        // The flow of frame target+1 lives on the target's grid and points into target+1,
+        // the second source.
+        if batch.iter().all(|(_, t, src)| src[1] == t + 1) {
+            let observed = noisy_flow(
+                &stack(
+                    &batch
+                        .iter()
+                        .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
+                        .collect::<Vec<_>>(),
+                    device,
+                ),
+                opt.flow_noise,
+            );
+            let rigid = rigid_flow(&depth, &poses[1], &k);
+            let e = (rigid - observed)
+                .square()
+                .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+                .clamp_min(1e-8)
+                .sqrt();
+            let robust = ((e / FLOW_ROBUST_SCALE).log1p() * FLOW_ROBUST_SCALE).mean(Kind::Float);
+            flow_err = robust.double_value(&[]);
+            loss += robust * opt.flow_consistency;
+        }
+    }
     let kept = mask.mean(Kind::Float).double_value(&[]);
     (
         loss,
-        [photo.double_value(&[]), smooth.double_value(&[]), kept],
+        [
+            photo.double_value(&[]),
+            smooth.double_value(&[]),
+            kept,
+            flow_err,
+        ],
     )
 }
 
@@ -636,15 +712,25 @@ pub fn train(
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
                 );
-                if opt.distill > 0.0 {
+                if opt.distill > 0.0 || opt.feature_loss > 0.0 {
                     let future = stack(
                         &b.iter()
                             .map(|(s, t, _)| &seqs[*s].frames[*t].image)
                             .collect::<Vec<_>>(),
                         device,
                     );
-                    let teacher = tch::no_grad(|| oracle.forward(&future));
-                    loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
+                    let teacher_feats =
+                        tch::no_grad(|| oracle.encoder.forward(&normalise(&future)));
+                    if opt.distill > 0.0 {
+                        let teacher = tch::no_grad(|| oracle.decoder.forward(&teacher_feats));
+                        loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
+                    }
+                    if opt.feature_loss > 0.0 {
+                        let levels = out.features.len().max(1) as f64;
+                        for (f, t) in out.features.iter().zip(&teacher_feats) {
+                            loss += (f - t).abs().mean(Kind::Float) * (opt.feature_loss / levels);
+                        }
+                    }
                 }
                 (loss, terms)
             }
@@ -669,6 +755,7 @@ pub fn train(
             photometric: terms[0],
             smoothness: terms[1],
             automask_kept: terms[2],
+            flow_consistency: terms[3],
         };
         writeln!(log, "{}", serde_json::to_string(&line)?)?;
         progress.set_position(step as u64);

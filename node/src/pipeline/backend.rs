@@ -122,6 +122,7 @@ impl Backend {
         };
         let cfg = &self.forecaster.config;
         let (min_depth, max_depth) = (cfg.min_depth as f32, cfg.max_depth as f32);
+        let far_depth = cfg.far_depth;
         let (mh, mw) = (cfg.height, cfg.width);
         let (w, h) = match self.resolution {
             OutputResolution::Model => (mw as u32, mh as u32),
@@ -155,6 +156,11 @@ impl Backend {
                         continue;
                     }
                 }
+            }
+            // Beyond the range the depth net resolves: +inf (sky, far facades), in metres,
+            // so after any rescaling; relative depth has no metric range to cut.
+            if self.scaling != Scaling::Relative {
+                depth = crate::model::nets::far_to_infinity(&depth, far_depth);
             }
             let seq = self.sequence.entry(f.k).or_default();
             *seq += 1;

@@ -260,12 +260,28 @@ pub fn write_dataset(
     seed: u64,
     count: u32,
     out: &Path,
+    on_frame: impl FnMut(),
+) -> Result<Manifest, BagError> {
+    write_dataset_split(params, seed, count, out, None, on_frame)
+}
+
+/// [`write_dataset`], rendering only the scenes of `split` when given (the same scenes, names
+/// and splits as the full dataset: e.g. its test scenes at another resolution).
+pub fn write_dataset_split(
+    params: &SynthParams,
+    seed: u64,
+    count: u32,
+    out: &Path,
+    split: Option<&str>,
     mut on_frame: impl FnMut(),
 ) -> Result<Manifest, BagError> {
     std::fs::create_dir_all(out).map_err(|e| BagError::io(out, e))?;
     let mut sequences = Vec::new();
     for i in 0..count {
         let s = sequence_seed(seed, i);
+        if split.is_some_and(|want| want != split_of(s)) {
+            continue;
+        }
         let path: PathBuf = out.join(format!("seq_{i:04}"));
         let mut w = write_sequence(params, s, &path, &mut on_frame)?;
         w.info.split = split_of(s).into();
