@@ -465,6 +465,10 @@ struct TrainArgs {
     /// ego-motion against the input flow; 0 turns it off).
     #[arg(long, default_value_t = defnet::model::train::DEFAULT_FLOW_CONSISTENCY)]
     flow_consistency: f64,
+    /// The flow-consistency term on every pixel, not only where the photometric automask
+    /// keeps it.
+    #[arg(long)]
+    no_flow_automask: bool,
     /// Weight of the prior that pulls the mean disparity logit towards that of 10 m (keeps
     /// the sigmoid out of saturation early on; 0 turns it off).
     #[arg(long, default_value_t = defnet::model::train::DEFAULT_PRIOR_WEIGHT)]
@@ -525,6 +529,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.automask = !args.no_automask;
         o.flow_noise = args.flow_noise;
         o.flow_consistency = args.flow_consistency;
+        o.flow_automask = !args.no_flow_automask;
         o.prior_weight = args.prior_weight;
         if o.stage != Stage::Oracle {
             o.distill = args.distill;

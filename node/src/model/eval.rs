@@ -878,7 +878,10 @@ mod tests {
         assert!((m - 0.233_333).abs() < 1e-5);
         assert!(lo < m && m < hi && lo >= 0.1 && hi <= 0.4, "{lo} {m} {hi}");
         let (_, lo2, hi2) = bootstrap_mean(&[0.2; 6], 2000, 0).unwrap();
-        assert_eq!((lo2, hi2), (0.2, 0.2));
+        assert!(
+            (lo2 - 0.2).abs() < 1e-12 && (hi2 - 0.2).abs() < 1e-12,
+            "{lo2} {hi2}"
+        );
         assert_eq!(
             bootstrap_mean(&spread, 500, 7),
             bootstrap_mean(&spread, 500, 7)

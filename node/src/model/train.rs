@@ -129,6 +129,10 @@ pub struct TrainOptions {
     /// depth a signal where the photometric loss has none (textureless sky and road).
     #[serde(default)]
     pub flow_consistency: f64,
+    /// The flow-consistency term only on pixels the photometric automask keeps (objects
+    /// moving with the camera show the flow of infinity). Files from before it: off.
+    #[serde(default)]
+    pub flow_automask: bool,
     /// Forecast stage: weight of the paper's Eq. 2 as a dense loss, the L1 distance per
     /// pyramid level between the forecast features and the frozen Oracle encoder's features
     /// of the observed frame t+k (self-supervised like the distillation).
@@ -189,6 +193,7 @@ impl TrainOptions {
             pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
             pose_flow: true,
             flow_consistency: DEFAULT_FLOW_CONSISTENCY,
+            flow_automask: true,
             feature_loss: if stage_is_forecast {
                 DEFAULT_FEATURE_LOSS
             } else {
@@ -364,7 +369,15 @@ fn view_synthesis_loss(
                 .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
                 .clamp_min(1e-8)
                 .sqrt();
-            let robust = ((e / FLOW_ROBUST_SCALE).log1p() * FLOW_ROBUST_SCALE).mean(Kind::Float);
+            let robust = (e / FLOW_ROBUST_SCALE).log1p() * FLOW_ROBUST_SCALE;
+            // Only where the photometric automask keeps the pixel: a car driving at the ego's
+            // speed shows the flow of infinity, and the unwarped source explains it best.
+            let robust = if opt.flow_automask {
+                let m = mask.detach();
+                (robust * &m).sum(Kind::Float) / (m.sum(Kind::Float) + 1.0)
+            } else {
+                robust.mean(Kind::Float)
+            };
             flow_err = robust.double_value(&[]);
             loss += robust * opt.flow_consistency;
         }
