@@ -20,6 +20,7 @@ Types are declared here from the ROS 2 .msg definitions with the DDS names rmw u
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -193,12 +194,14 @@ def serve(args):
                     continue
                 img = s.depth if name.startswith("/defnet/forecast") else s
                 depths = [x for x in memoryview(bytes(img.data)).cast("f")]
-                finite = [d for d in depths if d == d]
+                # +inf (REP 118: beyond range) is valid depth but not JSON: counted apart.
+                finite = [d for d in depths if math.isfinite(d)]
                 entry = {
                     "stamp_ns": img.header.stamp.sec * 10**9 + img.header.stamp.nanosec,
                     "frame_id": img.header.frame_id, "width": img.width, "height": img.height,
                     "encoding": img.encoding, "min": min(finite) if finite else None,
                     "max": max(finite) if finite else None, "received": time.time(),
+                    "infinite": sum(1 for d in depths if d == float("inf")),
                 }
                 if name.startswith("/defnet/forecast"):
                     entry.update(source_ns=s.source_stamp.sec * 10**9 + s.source_stamp.nanosec,

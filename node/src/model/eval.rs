@@ -81,15 +81,7 @@ impl Mean {
     }
 
     pub fn add(&mut self, m: Metrics) {
-        let s = &mut self.sum;
-        s.a1 += m.a1;
-        s.a2 += m.a2;
-        s.a3 += m.a3;
-        s.abs_rel += m.abs_rel;
-        s.sq_rel += m.sq_rel;
-        s.rmse += m.rmse;
-        s.rmse_log += m.rmse_log;
-        self.n += 1;
+        self.merge(&Mean { sum: m, n: 1 });
     }
 
     /// Adds every image of `other`.

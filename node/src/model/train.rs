@@ -65,7 +65,8 @@ fn monodepth2_translation_scale() -> f64 {
 /// output of order one covers it (monodepth2's 0.01 would need outputs of tens).
 pub const DEFAULT_POSE_TRANSLATION_SCALE: f64 = 1.0;
 
-/// Training options; defaults are what the shipped weights used.
+/// Training options. Defaults: what the shipped weights used, except the logit prior, which
+/// training from scratch needs (the shipped Oracle's last run, a fine-tune, turned it off).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
     pub stage: Stage,
@@ -143,10 +144,10 @@ pub struct TrainOptions {
 }
 
 /// Default of [`TrainOptions::flow_consistency`].
-pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.0;
+pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
 
 /// Default of [`TrainOptions::feature_loss`].
-pub const DEFAULT_FEATURE_LOSS: f64 = 0.0;
+pub const DEFAULT_FEATURE_LOSS: f64 = 0.1;
 
 /// Scale of the flow-consistency term's robust penalty, pixels: `s ln(1 + e / s)` is L1 for
 /// small errors and grows only logarithmically for the flow of moving vehicles.
