@@ -139,7 +139,11 @@ fn nan_and_inf_flow_is_repaired_and_counted() {
     for (i, fl) in &frames {
         p.handle(Input::Image(i.clone()), Instant::now());
         for o in p.handle(Input::Flow(fl.clone()), Instant::now()) {
-            finite &= o.depth_values().iter().all(|x| x.is_finite());
+            // +inf is valid (REP 118: beyond range, the sky); NaN or a forecast gone all
+            // +inf would be the poisoned flow showing through.
+            let d = o.depth_values();
+            finite &= d.iter().all(|x| !x.is_nan() && *x > 0.0)
+                && d.iter().filter(|x| x.is_finite()).count() > d.len() / 2;
             n += 1;
         }
     }

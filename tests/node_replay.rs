@@ -222,9 +222,11 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
             (200, 96, "32FC1")
         );
         let v = img.to_f32(Encoding::F32C1).unwrap();
+        // Metres within the model's range below `far_depth`, +inf beyond it (REP 118).
         assert!(v
             .iter()
-            .all(|d| d.is_finite() && (0.09..=100.1).contains(d)));
+            .all(|d| *d == f32::INFINITY || (0.09..80.0).contains(d)));
+        assert!(v.iter().any(|d| d.is_finite()));
         seen += 1;
     }
     assert_eq!(seen, 11);
