@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::defnet;
+use common::{defnet, run_ok};
 use defnet::bag::{BagReader, BagWriter, MessageFilter, QosProfile};
 use defnet::model::config::ModelConfig;
 use defnet::model::nets::{normalise, DeFNet, Oracle};
@@ -122,21 +122,16 @@ fn train_without_depth_labels_then_eval() {
     let eval_on = data.join("seq_0000");
     let json = dir.path().join("eval.json");
     let viz = dir.path().join("viz");
-    let out = defnet()
-        .args(["eval", "--data"])
-        .arg(&eval_on)
-        .arg("--weights")
-        .arg(&models)
-        .arg("--json")
-        .arg(&json)
-        .arg("--viz")
-        .arg(&viz)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = run_ok(
+        defnet()
+            .args(["eval", "--data"])
+            .arg(&eval_on)
+            .arg("--weights")
+            .arg(&models)
+            .arg("--json")
+            .arg(&json)
+            .arg("--viz")
+            .arg(&viz),
     );
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
@@ -185,19 +180,14 @@ fn shipped_weights_beat_copy_last_on_the_bundled_drive() {
     let root = common::repo();
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("eval.json");
-    let out = defnet()
-        .args(["eval", "--data"])
-        .arg(root.join("bags/sample"))
-        .arg("--weights")
-        .arg(root.join("models"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        defnet()
+            .args(["eval", "--data"])
+            .arg(root.join("bags/sample"))
+            .arg("--weights")
+            .arg(root.join("models"))
+            .arg("--json")
+            .arg(&json),
     );
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

@@ -43,6 +43,17 @@ pub fn defnet() -> Command {
     Command::new(env!("CARGO_BIN_EXE_defnet"))
 }
 
+/// Runs `cmd` to completion and fails the test with its stderr unless it succeeded.
+pub fn run_ok(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().expect("run command");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// A network namespace holding only `lo` (up, multicast on), so DDS traffic cannot leave
 /// loopback whatever the peers do. Deleted on drop. Needs root, as in CI.
 pub struct NetNs {
