@@ -5,6 +5,7 @@
 
 pub mod bag;
 pub mod bench;
+pub mod flow;
 pub mod model;
 pub mod pipeline;
 pub mod probe;
