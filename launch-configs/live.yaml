@@ -1,5 +1,6 @@
 # defnet on a live camera: `defnet node --params launch-configs/live.yaml`.
-# Inputs: a camera driver (image + camera_info) and an optical-flow node (32FC2, t-1 -> t).
+# Inputs: a camera driver (image + camera_info). The node computes the optical flow itself
+# (flow.source builtin); with an optical-flow node (32FC2, t-1 -> t) set flow.source: topic.
 # Every key is optional; `defnet node --params FILE --print-params` lists them all.
 defnet:
   ros__parameters:
@@ -12,6 +13,11 @@ defnet:
     camera_height_m: 1.65   # used by scale_mode camera_height
     sync_tolerance_ms: 5.0
     max_queue: 4            # a live node prefers fresh forecasts over completeness
+    flow:
+      source: builtin       # topic: subscribe to topics.flow instead
+      publish: false        # true: also publish the computed flow on topics.flow
+      preset: medium        # DIS preset: ultrafast, fast or medium (README: error and time)
+      working_width: 512    # wider images are shrunk to this before DIS
     topics:
       image: /camera/image_raw
       flow: /camera/flow

@@ -93,32 +93,62 @@ fn wrong_sizes_and_steps_are_dropped_and_counted() {
     assert!(out[14..].iter().all(|&n| n == 2), "{out:?}");
 }
 
+/// Every second pixel of every second row of a 32FC2 field, its vectors halved (`sx`, `sy`: 2
+/// for half size in that direction, 1 to keep it).
+fn subsample(f: &Image, sx: usize, sy: usize) -> Image {
+    let v = f.to_f32(Encoding::F32C2).unwrap();
+    let (w, h) = (f.width as usize, f.height as usize);
+    let out: Vec<f32> = (0..h / sy)
+        .flat_map(|y| (0..w / sx).map(move |x| (y * sy * w + x * sx) * 2))
+        .flat_map(|i| [v[i] / sx as f32, v[i + 1] / sy as f32])
+        .collect();
+    Image::from_f32(
+        f.header.clone(),
+        (w / sx) as u32,
+        (h / sy) as u32,
+        Encoding::F32C2,
+        &out,
+    )
+    .unwrap()
+}
+
 #[test]
-fn image_and_flow_of_different_resolutions() {
+fn flow_at_half_size_is_resampled_and_another_aspect_ratio_is_dropped() {
     let d = drive();
     let mut p = pipeline();
     let mut frames = d.frames[..20].to_vec();
-    // A half-size flow field for frame 12.
-    let f = &frames[12].1;
-    let v = f.to_f32(Encoding::F32C2).unwrap();
-    let (w, h) = (f.width as usize, f.height as usize);
-    let half: Vec<f32> = (0..h / 2)
-        .flat_map(|y| (0..w / 2).flat_map(move |x| [2 * y * w + 2 * x, 2 * y * w + 2 * x]))
-        .enumerate()
-        .map(|(i, px)| v[px * 2 + i % 2])
-        .collect();
-    frames[12].1 = Image::from_f32(
-        f.header.clone(),
-        f.width / 2,
-        f.height / 2,
-        Encoding::F32C2,
-        &half,
-    )
-    .unwrap();
+    // Frames 8 to 12: half-size flow in pixels of the half-size grid, as flow nodes
+    // often publish it; frame 14: half width only (a crop, not a scaled view).
+    for f in &mut frames[8..=12] {
+        f.1 = subsample(&f.1, 2, 2);
+    }
+    frames[14].1 = subsample(&frames[14].1, 2, 1);
     let out = feed(&mut p, Some(&d.info), &frames);
-    assert_eq!(p.diag.get(Reason::ResolutionMismatch), 1);
-    assert_eq!(out[12], 0);
-    assert!(out[13..].iter().all(|&n| n == 2), "{out:?}");
+    assert_eq!(
+        p.diag.get(Reason::ResolutionMismatch),
+        1,
+        "{:?}",
+        p.diag.counts
+    );
+    // The window fills at frame 9 as in a clean run, half-size flow in it or not.
+    assert_eq!(out[..9], [0; 9], "{out:?}");
+    assert!(out[9..=12].iter().all(|&n| n == 2), "{out:?}");
+    assert_eq!(out[14], 0);
+    assert!(out[15..].iter().all(|&n| n == 2), "{out:?}");
+
+    // The resampled half-size field is the full one at model size, to within the
+    // subsampling (vectors rescaled to model pixels, not left in half-size pixels).
+    use defnet::model::preprocess::flow_tensor;
+    let full = &d.frames[10].1;
+    let (a, _) = flow_tensor(full, 64, 128).unwrap();
+    let (b, _) = flow_tensor(&subsample(full, 2, 2), 64, 128).unwrap();
+    let scale = a.abs().mean(tch::Kind::Float).double_value(&[]);
+    let diff = (a - b).abs().mean(tch::Kind::Float).double_value(&[]);
+    assert!(scale > 0.1, "the drive moves: mean |flow| {scale}");
+    assert!(
+        diff < 0.25 * scale,
+        "mean difference {diff} against mean |flow| {scale}"
+    );
 }
 
 #[test]
@@ -507,7 +537,7 @@ fn supervised(
     params.weights = repo().join("models");
     let mut backend = load_backend(&params).unwrap();
     backend.inject_panic_at_frame(Some(panic_at));
-    let mut front = frontend_for(&params, &backend);
+    let mut front = frontend_for(&params, &backend).unwrap();
     let diag = std::sync::Mutex::new(Diagnostics::new());
     let mut sup = Supervisor::new(backend, policy, Box::new(move || load_backend(&params)));
     front.camera_info_in(d.info.clone(), &mut diag.lock().unwrap());
@@ -629,4 +659,183 @@ fn images_over_the_size_limits_are_dropped_and_counted() {
     )
     .unwrap();
     assert_eq!((s.messages_in, s.frames), (0, 0));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Built-in flow (`flow.source: builtin`): images alone, the node computes the flow.
+
+fn builtin_pipeline(publish: bool) -> Pipeline {
+    let mut p = NodeParams::from_file(&repo().join("launch-configs/ci-camera-only.yaml")).unwrap();
+    p.weights = repo().join("models");
+    p.flow.publish = publish;
+    Pipeline::new(&p).unwrap()
+}
+
+/// Feeds camera_info (once) and the images; returns forecasts per image.
+fn feed_images(p: &mut Pipeline, info: Option<&CameraInfo>, images: &[Image]) -> Vec<usize> {
+    if let Some(i) = info {
+        p.handle(Input::CameraInfo(Box::new(i.clone())), Instant::now());
+    }
+    images
+        .iter()
+        .map(|i| p.handle(Input::Image(i.clone()), Instant::now()).len())
+        .collect()
+}
+
+/// An rgb8 image in `enc` (bgr8: channels swapped; mono8: BT.601 luma).
+fn in_encoding(img: &Image, enc: Encoding) -> Image {
+    let rgb = img.to_rgb8().unwrap();
+    let data = match enc {
+        Encoding::Rgb8 => rgb,
+        Encoding::Bgr8 => rgb
+            .chunks_exact(3)
+            .flat_map(|p| [p[2], p[1], p[0]])
+            .collect(),
+        Encoding::Mono8 => rgb
+            .chunks_exact(3)
+            .map(|p| {
+                (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32).round() as u8
+            })
+            .collect(),
+        _ => unreachable!(),
+    };
+    Image::from_bytes(img.header.clone(), img.width, img.height, enc, data).unwrap()
+}
+
+#[test]
+fn builtin_flow_forecasts_from_rgb8_bgr8_and_mono8_images_alone() {
+    let d = drive();
+    let images: Vec<Image> = d.frames[..20].iter().map(|f| f.0.clone()).collect();
+    let mut depth_of = BTreeMap::new();
+    for enc in [Encoding::Rgb8, Encoding::Bgr8, Encoding::Mono8] {
+        let mut p = builtin_pipeline(false);
+        p.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+        let mut out = Vec::new();
+        let mut last = None;
+        for i in &images {
+            let f = p.handle(Input::Image(in_encoding(i, enc)), Instant::now());
+            out.push(f.len());
+            if let Some(f) = f.last() {
+                last = Some(f.image_msg().data);
+            }
+        }
+        // The first image has no predecessor: counted, no flow; from the second the window
+        // fills as with a flow topic (10 frames), so forecasts start at image 10.
+        assert_eq!(p.diag.get(Reason::FlowRestart), 1, "{enc:?}");
+        assert_eq!(out[..10], [0; 10], "{enc:?}: {out:?}");
+        assert!(out[10..].iter().all(|&n| n == 2), "{enc:?}: {out:?}");
+        depth_of.insert(enc.as_str(), last.unwrap());
+    }
+    // bgr8 is the same picture as rgb8: the same forecast, bit for bit.
+    assert_eq!(depth_of["rgb8"], depth_of["bgr8"]);
+    // Flow messages are ignored with the built-in flow: the same forecasts as images alone.
+    let mut p = builtin_pipeline(false);
+    p.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+    let with_flow: Vec<usize> = d.frames[..20]
+        .iter()
+        .map(|(i, f)| {
+            let n = p.handle(Input::Image(i.clone()), Instant::now()).len();
+            n + p.handle(Input::Flow(f.clone()), Instant::now()).len() * 100
+        })
+        .collect();
+    assert_eq!(with_flow[..10], [0; 10], "{with_flow:?}");
+    assert!(with_flow[10..].iter().all(|&n| n == 2), "{with_flow:?}");
+    assert_eq!(p.diag.get(Reason::Unpaired), 0);
+}
+
+#[test]
+fn builtin_flow_follows_the_project_convention() {
+    // The published flow of image t, on image t-1's grid and pointing forward, is close to
+    // the renderer's exact flow (a reversed or shifted convention would be far worse than
+    // zero flow).
+    let d = drive();
+    let mut p = builtin_pipeline(true);
+    p.handle(Input::CameraInfo(Box::new(d.info.clone())), Instant::now());
+    let (mut est, mut zero, mut n) = (0.0, 0.0, 0);
+    for (i, (image, exact)) in d.frames[..30].iter().enumerate() {
+        p.handle(Input::Image(image.clone()), Instant::now());
+        let flow = p.take_estimated_flow();
+        if i == 0 {
+            assert!(flow.is_none(), "the first image has no flow");
+            continue;
+        }
+        let flow = flow.expect("flow.publish keeps every computed flow");
+        assert_eq!(flow.header, image.header);
+        assert_eq!(
+            (flow.width, flow.height, flow.encoding.as_str()),
+            (image.width, image.height, "32FC2")
+        );
+        let truth = exact.to_f32(Encoding::F32C2).unwrap();
+        let e = flow.to_f32(Encoding::F32C2).unwrap();
+        est += defnet::flow::end_point_error(&e, &truth, None).unwrap();
+        zero += defnet::flow::end_point_error(&vec![0.0; truth.len()], &truth, None).unwrap();
+        n += 1;
+    }
+    let (est, zero) = (est / n as f64, zero / n as f64);
+    assert!(
+        est < 0.75 * zero,
+        "EPE {est:.3} px against {zero:.3} px for zero flow"
+    );
+}
+
+#[test]
+fn builtin_flow_restarts_on_a_resolution_change_and_a_gap() {
+    let d = drive();
+    // Frames 12 on at half size (2x2 averages), with a camera_info of that size.
+    let half = |img: &Image| {
+        let (w, h) = (img.width as usize, img.height as usize);
+        let rgb = img.to_rgb8().unwrap();
+        let data: Vec<u8> = (0..h / 2)
+            .flat_map(|y| (0..w / 2).map(move |x| (y, x)))
+            .flat_map(|(y, x)| {
+                let rgb = &rgb;
+                (0..3).map(move |c| {
+                    let at = |yy: usize, xx: usize| rgb[(yy * w + xx) * 3 + c] as u32;
+                    ((at(2 * y, 2 * x)
+                        + at(2 * y, 2 * x + 1)
+                        + at(2 * y + 1, 2 * x)
+                        + at(2 * y + 1, 2 * x + 1)
+                        + 2)
+                        / 4) as u8
+                })
+            })
+            .collect();
+        Image::from_bytes(
+            img.header.clone(),
+            img.width / 2,
+            img.height / 2,
+            Encoding::Rgb8,
+            data,
+        )
+        .unwrap()
+    };
+    let mut p = builtin_pipeline(false);
+    let images: Vec<Image> = d.frames[..12].iter().map(|f| f.0.clone()).collect();
+    let mut out = feed_images(&mut p, Some(&d.info), &images);
+    let mut info = d.info.clone();
+    info.width /= 2;
+    info.height /= 2;
+    for v in info.k.iter_mut().take(6) {
+        *v /= 2.0;
+    }
+    let images: Vec<Image> = d.frames[12..24].iter().map(|f| half(&f.0)).collect();
+    out.extend(feed_images(&mut p, Some(&info), &images));
+    assert_eq!(p.diag.get(Reason::FlowRestart), 2, "{:?}", p.diag.counts);
+    // Only the first half-size image is lost; the window goes on across the change.
+    assert_eq!(out[12], 0, "{out:?}");
+    assert!(out[13..].iter().all(|&n| n == 2), "{out:?}");
+
+    // A gap longer than the window: the image after it gets no flow, the window restarts.
+    let mut p = builtin_pipeline(false);
+    let images: Vec<Image> = d.frames[..12]
+        .iter()
+        .chain(&d.frames[27..40])
+        .map(|f| f.0.clone())
+        .collect();
+    let out = feed_images(&mut p, Some(&d.info), &images);
+    assert_eq!(p.diag.get(Reason::FlowRestart), 2, "{:?}", p.diag.counts);
+    assert_eq!(p.diag.get(Reason::GapReset), 1, "{:?}", p.diag.counts);
+    let after = &out[12..];
+    assert_eq!(after[..10], [0; 10], "{out:?}");
+    assert!(after[10..].iter().all(|&n| n == 2), "{out:?}");
 }

@@ -74,6 +74,56 @@ fn golden_replay_of_the_bundled_bag() {
 }
 
 #[test]
+fn camera_only_bag_replays_with_the_builtin_flow_against_its_golden() {
+    // bags/sample without its flow topics: what a camera-only stack records.
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("camera_only.mcap");
+    common::copy_without(
+        &repo().join("bags/sample"),
+        &bag,
+        &["/camera/flow", "/camera/flow_occlusion"],
+    );
+    let golden = "bags/golden/sample_builtin_flow_forecasts.mcap";
+    let replay_of = |bag: &Path, out: &Path| {
+        let o = defnet()
+            .current_dir(repo())
+            .arg("replay")
+            .arg(bag)
+            .args(["--params", "launch-configs/ci-camera-only.yaml", "--out"])
+            .arg(out)
+            .args(["--compare", golden])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(
+            o.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        stdout
+    };
+    let out = dir.path().join("out.mcap");
+    let stdout = replay_of(&bag, &out);
+    assert!(
+        stdout.contains("replay matches the expected bag"),
+        "{stdout}"
+    );
+    // Every possible frame: 70 images, the first without a predecessor, windows of 10.
+    assert!(
+        stdout.contains("69 frames, forecasts k5: 60, k10: 60"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("flow_restart 1"), "{stdout}");
+    assert_eq!(counts(&out)["/defnet/depth/k5"], 60);
+    // The bag with its flow topic gives the same forecasts: the built-in flow ignores it.
+    let stdout = replay_of(&repo().join("bags/sample"), &dir.path().join("out2.mcap"));
+    assert!(
+        stdout.contains("replay matches the expected bag"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn compare_fails_on_a_changed_forecast() {
     let golden = repo().join("bags/golden/sample_forecasts.mcap");
     let dir = tempfile::tempdir().unwrap();

@@ -402,7 +402,11 @@ mod stamps {
         /// No panic (in this debug build, overflow panics), dt stays in (0, 10 s], and every
         /// target stamp and its ROS time are computed without wrapping.
         #[test]
-        fn extreme_stamps_never_panic_and_dt_stays_bounded(ns in timeline(), k in 1usize..2000) {
+        fn extreme_stamps_never_panic_and_dt_stays_bounded(
+            ns in timeline(),
+            k in 1usize..2000,
+            builtin in any::<bool>(),
+        ) {
             let mut front = Frontend::new(FrontendOptions {
                 height: 4,
                 width: 8,
@@ -411,14 +415,20 @@ mod stamps {
                 max_pending: 4,
                 gap_reset_factor: 1.0,
                 max_image: (64, 64, 1 << 20),
-            });
+                // Built-in flow: the stamps also drive its restarts (flow messages are ignored).
+                builtin_flow: builtin.then(defnet::flow::DisOptions::default),
+                keep_estimated_flow: builtin,
+            })
+            .unwrap();
             let mut diag = Diagnostics::new();
             let info = CameraInfo::pinhole(Header::default(), 8, 4, 4.0, 4.0, 3.5, 1.5);
             front.camera_info_in(info, &mut diag);
             for t in ns {
                 let (img, flow) = pair(Time::from_nanos(t));
-                front.image_in(img, Instant::now(), &mut diag);
-                if let Some(frame) = front.flow_in(flow, Instant::now(), &mut diag) {
+                let from_image = front.image_in(img, Instant::now(), &mut diag);
+                let from_flow = front.flow_in(flow, Instant::now(), &mut diag);
+                prop_assert!(!(builtin && from_flow.is_some()), "flow message used with builtin flow");
+                for frame in from_image.into_iter().chain(from_flow) {
                     if let Some(dt) = frame.dt_ns {
                         prop_assert!(dt > 0 && dt <= MAX_DT_NS, "dt {}", dt);
                     }

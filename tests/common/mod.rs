@@ -131,3 +131,24 @@ impl Drop for NetNs {
 pub fn cyclone_uri() -> String {
     "<CycloneDDS><Domain><General><Interfaces><NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces><AllowMulticast>true</AllowMulticast></General></Domain></CycloneDDS>".into()
 }
+
+/// Copies `bag` to `out` without the messages of `drop` (e.g. a camera-only recording made
+/// from a bag with flow), every other message byte for byte.
+pub fn copy_without(bag: &std::path::Path, out: &std::path::Path, drop: &[&str]) {
+    use defnet::bag::{BagReader, BagWriter, MessageFilter};
+    let r = BagReader::open(bag).unwrap();
+    let mut w = BagWriter::create(out).unwrap();
+    let mut ids = std::collections::HashMap::new();
+    for m in r.messages(MessageFilter::all()) {
+        let m = m.unwrap();
+        if drop.contains(&m.channel.topic.as_str()) {
+            continue;
+        }
+        let id = *ids
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
+        w.write_cdr(id, m.log_time, m.publish_time, &m.data)
+            .unwrap();
+    }
+    w.finish().unwrap();
+}

@@ -15,7 +15,8 @@ pub enum Reason {
     WrongEncoding,
     /// step, width, height and data length disagree.
     BadSize,
-    /// Image and flow of one stamp have different sizes.
+    /// Image and flow of one stamp have different aspect ratios (another size alone is
+    /// resampled).
     ResolutionMismatch,
     /// Frames before the first camera_info.
     CameraInfoMissing,
@@ -48,10 +49,16 @@ pub enum Reason {
     ModelFailure,
     /// Messages not recorded because the recorder's queue was over its byte budget.
     RecordDropped,
+    /// Built-in flow: an image with no usable predecessor (the first one, a size change, a
+    /// gap longer than the window, a stamp not newer than the last); it gets no flow and
+    /// starts the stream anew.
+    FlowRestart,
+    /// Built-in flow: the estimator failed on an image (it is dropped, the stream restarts).
+    FlowFailed,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 19] = [
+    pub const ALL: [Reason; 21] = [
         Reason::MalformedCdr,
         Reason::WrongEncoding,
         Reason::BadSize,
@@ -71,6 +78,8 @@ impl Reason {
         Reason::TooLarge,
         Reason::ModelFailure,
         Reason::RecordDropped,
+        Reason::FlowRestart,
+        Reason::FlowFailed,
     ];
 
     /// The diagnostics key.
@@ -95,12 +104,14 @@ impl Reason {
             Reason::TooLarge => "too_large",
             Reason::ModelFailure => "model_failure",
             Reason::RecordDropped => "record_dropped",
+            Reason::FlowRestart => "flow_restart",
+            Reason::FlowFailed => "flow_failed",
         }
     }
 
     /// Whether the input was lost (as opposed to repaired or expected).
     pub fn is_loss(self) -> bool {
-        !matches!(self, Reason::FlowNonFinite)
+        !matches!(self, Reason::FlowNonFinite | Reason::FlowRestart)
     }
 }
 

@@ -3,6 +3,7 @@
 
 use super::diagnostics::{Diagnostics, Reason};
 use super::sync::{InputSync, Pair};
+use crate::flow::{DisFlow, DisOptions, FlowError, FlowStage, StageOutcome};
 use crate::model::preprocess::{flow_tensor, image_tensor};
 use defnet_msgs::image::{Encoding, ImageError};
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
@@ -46,6 +47,11 @@ pub struct FrontendOptions {
     pub gap_reset_factor: f64,
     /// Largest image or flow accepted: width, height (pixels) and payload (bytes).
     pub max_image: (u32, u32, u64),
+    /// Compute the flow from consecutive images with these settings instead of taking flow
+    /// messages.
+    pub builtin_flow: Option<DisOptions>,
+    /// Keep each computed flow for [`Frontend::take_estimated_flow`] (to publish it).
+    pub keep_estimated_flow: bool,
 }
 
 const DT_HISTORY: usize = 15;
@@ -58,6 +64,14 @@ pub const MAX_DT_NS: i64 = 10_000_000_000;
 /// just after its first image and flow (DDS gives no order across topics).
 pub const FRAMES_AWAITING_INFO: usize = 2;
 
+/// The diagnostics reason of an image or flow that cannot be read.
+fn image_reason(e: &ImageError) -> Reason {
+    match e {
+        ImageError::WrongEncoding { .. } | ImageError::UnknownEncoding(_) => Reason::WrongEncoding,
+        _ => Reason::BadSize,
+    }
+}
+
 /// The front end's state.
 #[derive(Debug)]
 pub struct Frontend {
@@ -68,18 +82,38 @@ pub struct Frontend {
     awaiting_info: VecDeque<(Pair, Instant)>,
     last_stamp: Option<i64>,
     diffs: VecDeque<i64>,
+    /// The built-in flow, when `opts.builtin_flow` asks for it.
+    flow_stage: Option<FlowStage>,
+    estimated_flow: Option<Image>,
 }
 
 impl Frontend {
-    pub fn new(opts: FrontendOptions) -> Self {
-        Frontend {
+    /// Fails only if the built-in flow's estimator cannot be created.
+    pub fn new(opts: FrontendOptions) -> Result<Self, FlowError> {
+        let flow_stage = match opts.builtin_flow {
+            Some(o) => Some(FlowStage::new(DisFlow::new(o)?)),
+            None => None,
+        };
+        Ok(Frontend {
             sync: InputSync::new(opts.sync_tolerance_ns, opts.max_pending),
             opts,
             camera_info: None,
             awaiting_info: VecDeque::new(),
             last_stamp: None,
             diffs: VecDeque::new(),
-        }
+            flow_stage,
+            estimated_flow: None,
+        })
+    }
+
+    /// Whether flow is computed here from the images (flow messages are then ignored).
+    pub fn builtin_flow(&self) -> bool {
+        self.flow_stage.is_some()
+    }
+
+    /// The flow computed for the latest image, once (with `keep_estimated_flow`).
+    pub fn take_estimated_flow(&mut self) -> Option<Image> {
+        self.estimated_flow.take()
     }
 
     /// The latest valid camera_info.
@@ -124,8 +158,61 @@ impl Frontend {
         if !self.size_ok("image", &image, diag) {
             return None;
         }
+        if self.flow_stage.is_some() {
+            return self.image_with_builtin_flow(image, received, diag);
+        }
         let pair = self.sync.push_image(image, diag)?;
         self.accept(pair, received, diag)
+    }
+
+    fn image_with_builtin_flow(
+        &mut self,
+        image: Image,
+        received: Instant,
+        diag: &mut Diagnostics,
+    ) -> Option<Prepared> {
+        let stamp_ns = image.header.stamp.as_nanos();
+        // The same gap that restarts the window restarts the flow (jumps back alike).
+        let max_gap = self
+            .dt_ns()
+            .map(|dt| (dt as f64 * self.opts.span as f64 * self.opts.gap_reset_factor) as i64)
+            .unwrap_or(DEFAULT_JUMP_NS)
+            .min(MAX_DT_NS);
+        let stage = self.flow_stage.as_mut()?;
+        match stage.push(&image, max_gap) {
+            Ok(StageOutcome::Flow(flow)) => {
+                if self.opts.keep_estimated_flow {
+                    self.estimated_flow = Some(flow.clone());
+                }
+                let pair = Pair {
+                    stamp_ns,
+                    image,
+                    flow,
+                };
+                self.accept(pair, received, diag)
+            }
+            Ok(StageOutcome::Restart(r)) => {
+                diag.count(
+                    Reason::FlowRestart,
+                    format!("image at {stamp_ns} ns gets no built-in flow: {r}"),
+                );
+                None
+            }
+            Err(FlowError::Image(e)) => {
+                diag.count(
+                    image_reason(&e),
+                    format!("image at {stamp_ns} ns dropped: {e}"),
+                );
+                None
+            }
+            Err(e) => {
+                diag.count(
+                    Reason::FlowFailed,
+                    format!("image at {stamp_ns} ns dropped: built-in flow failed: {e}"),
+                );
+                None
+            }
+        }
     }
 
     /// Whether `m` is within the size limits (counted as `too_large` if not).
@@ -154,7 +241,7 @@ impl Frontend {
         received: Instant,
         diag: &mut Diagnostics,
     ) -> Option<Prepared> {
-        if !self.size_ok("flow", &flow, diag) {
+        if self.flow_stage.is_some() || !self.size_ok("flow", &flow, diag) {
             return None;
         }
         let pair = self.sync.push_flow(flow, diag)?;
@@ -197,12 +284,7 @@ impl Frontend {
             image,
             flow,
         } = pair;
-        let what = |e: &ImageError| match e {
-            ImageError::WrongEncoding { .. } | ImageError::UnknownEncoding(_) => {
-                Reason::WrongEncoding
-            }
-            _ => Reason::BadSize,
-        };
+        let what = image_reason;
         use Encoding::*;
         if let Err(e) = image.layout_as(&[Rgb8, Bgr8, Mono8]) {
             diag.count(what(&e), format!("image at {stamp_ns} ns dropped: {e}"));
@@ -212,11 +294,14 @@ impl Frontend {
             diag.count(what(&e), format!("flow at {stamp_ns} ns dropped: {e}"));
             return None;
         }
-        if (image.width, image.height) != (flow.width, flow.height) {
+        // Flow at another size (flow nodes often work at half size) is resampled with its
+        // vectors rescaled; only another aspect ratio (a crop) cannot be placed.
+        let expected_h = image.height as f64 * flow.width as f64 / image.width as f64;
+        if (flow.height as f64 - expected_h).abs() > 1.0 {
             diag.count(
                 Reason::ResolutionMismatch,
                 format!(
-                    "frame at {stamp_ns} ns dropped: image {}x{} but flow {}x{}",
+                    "frame at {stamp_ns} ns dropped: image {}x{} but flow {}x{}, another aspect ratio",
                     image.width, image.height, flow.width, flow.height
                 ),
             );

@@ -110,9 +110,9 @@ pub fn load_backend(p: &NodeParams) -> Result<Backend> {
 }
 
 /// The front end that suits `backend`.
-pub fn frontend_for(p: &NodeParams, backend: &Backend) -> Frontend {
+pub fn frontend_for(p: &NodeParams, backend: &Backend) -> Result<Frontend> {
     let c = &backend.forecaster.config;
-    Frontend::new(FrontendOptions {
+    let front = Frontend::new(FrontendOptions {
         height: c.height,
         width: c.width,
         span: backend.span(),
@@ -124,7 +124,11 @@ pub fn frontend_for(p: &NodeParams, backend: &Backend) -> Frontend {
             p.limits.max_image_height,
             p.limits.max_image_bytes,
         ),
+        builtin_flow: p.flow.builtin(),
+        keep_estimated_flow: p.flow.publish,
     })
+    .context("creating the built-in optical flow (OpenCV DIS)")?;
+    Ok(front)
 }
 
 /// Front end, model and counters in one synchronous pipeline: every frame is forecast.
@@ -138,7 +142,7 @@ impl Pipeline {
     pub fn new(p: &NodeParams) -> Result<Self> {
         let back = load_backend(p)?;
         Ok(Pipeline {
-            front: frontend_for(p, &back),
+            front: frontend_for(p, &back)?,
             back,
             diag: Diagnostics::new(),
         })
@@ -172,6 +176,11 @@ impl Pipeline {
             out.extend(done.outputs);
         }
         out
+    }
+
+    /// The flow the built-in estimator computed for the latest image (with `flow.publish`).
+    pub fn take_estimated_flow(&mut self) -> Option<Image> {
+        self.front.take_estimated_flow()
     }
 
     /// Counts a message of `topic` that could not be decoded.

@@ -2,6 +2,7 @@
 //! ROS 2 params file (`<node name or /**>: ros__parameters: {...}`). Unknown keys and invalid
 //! values are rejected with a message naming them.
 
+use crate::flow::{DisOptions, FlowSource, Preset};
 use crate::model::forecaster::Precision;
 use crate::topics;
 use anyhow::{bail, Context, Result};
@@ -204,6 +205,47 @@ impl Default for LimitParams {
     }
 }
 
+/// Where optical flow comes from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlowParams {
+    /// `topic`: subscribe to `topics.flow`; `builtin`: compute it from consecutive images
+    /// (OpenCV DIS) and subscribe to no flow topic.
+    pub source: FlowSource,
+    /// With `builtin`: also publish the computed flow on `topics.flow` (32FC2, at the image's
+    /// size), for other consumers and for recording.
+    pub publish: bool,
+    /// With `builtin`: DIS preset, ultrafast, fast or medium.
+    pub preset: Preset,
+    /// With `builtin`: images wider than this are shrunk to it (area averaging) before DIS,
+    /// pixels; 0 runs DIS at the image's size.
+    pub working_width: u32,
+}
+
+/// The built-in flow's defaults, chosen by `defnet bench flow` (README): DIS medium has the
+/// lowest end-point error at every size; up to 512 px wide it costs at most ~18 ms a frame on
+/// one core, and wider cameras are shrunk to 512 px first.
+impl Default for FlowParams {
+    fn default() -> Self {
+        FlowParams {
+            source: FlowSource::Topic,
+            publish: false,
+            preset: Preset::Medium,
+            working_width: 512,
+        }
+    }
+}
+
+impl FlowParams {
+    /// The DIS settings, when the flow is built in.
+    pub fn builtin(&self) -> Option<DisOptions> {
+        (self.source == FlowSource::Builtin).then_some(DisOptions {
+            preset: self.preset,
+            working_width: self.working_width,
+        })
+    }
+}
+
 /// `--record`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -263,6 +305,7 @@ pub struct NodeParams {
     /// restart or exit (non-zero) when the model thread fails; either way it is logged and
     /// `/diagnostics` reports ERROR at once.
     pub on_model_failure: ModelFailurePolicy,
+    pub flow: FlowParams,
     pub topics: TopicParams,
     pub qos: QosParams,
     pub discovery: DiscoveryParams,
@@ -291,6 +334,7 @@ impl Default for NodeParams {
             gap_reset_factor: 1.0,
             diagnostics_period_s: 1.0,
             on_model_failure: ModelFailurePolicy::Restart,
+            flow: FlowParams::default(),
             topics: TopicParams::default(),
             qos: QosParams::default(),
             discovery: DiscoveryParams::default(),
@@ -389,6 +433,9 @@ impl NodeParams {
         }
         if l.max_chunk_bytes < 1024 {
             return bad("limits.max_chunk_bytes: at least 1024 bytes");
+        }
+        if self.flow.publish && self.flow.source != FlowSource::Builtin {
+            return bad("flow.publish: only with flow.source builtin");
         }
         if self.record.max_queue_bytes == 0 {
             return bad("record.max_queue_bytes must be >= 1");

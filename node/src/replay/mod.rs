@@ -226,7 +226,7 @@ fn input_of(p: &NodeParams, msg: &BagMessage) -> Option<Result<Input, String>> {
     let t = msg.channel.topic.as_str();
     let r = if t == p.topics.image {
         msg.decode::<Image>().map(Input::Image)
-    } else if t == p.topics.flow {
+    } else if t == p.topics.flow && p.flow.builtin().is_none() {
         msg.decode::<Image>().map(Input::Flow)
     } else if t == p.topics.camera_info {
         msg.decode::<CameraInfo>()
@@ -249,6 +249,12 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
     let mut writer =
         BagWriter::create(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let outputs = add_outputs(&mut writer, params)?;
+    // Built-in flow with flow.publish: the computed flow replaces the bag's own on that topic.
+    let flow_out = if params.flow.builtin().is_some() && params.flow.publish {
+        Some(writer.add_topic(&params.topics.flow, Image::TYPE, QosProfile::sensor_data())?)
+    } else {
+        None
+    };
     let mut copied: HashMap<String, TopicId> = HashMap::new();
     let mut accuracy = Accuracy::default();
     let mut forecasts: BTreeMap<usize, u64> = BTreeMap::new();
@@ -279,7 +285,8 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
                 std::thread::sleep(wait);
             }
         }
-        if !opts.outputs_only {
+        let replaced = flow_out.is_some() && msg.channel.topic == params.topics.flow;
+        if !opts.outputs_only && !replaced {
             let id = match copied.get(&msg.channel.topic) {
                 Some(id) => *id,
                 None => {
@@ -303,6 +310,9 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
             }
             Some(Ok(input)) => pipeline.handle(input, Instant::now()),
         };
+        if let (Some(id), Some(flow)) = (flow_out, pipeline.take_estimated_flow()) {
+            writer.write(id, log, &flow)?;
+        }
         for f in &out {
             let img = f.image_msg();
             writer.write(outputs.depth[&f.k], log, &img)?;

@@ -95,7 +95,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         backend.inject_panic_at_frame(Some(n));
     }
     let shared = Arc::new(Shared {
-        front: Mutex::new(frontend_for(&p, &backend)),
+        front: Mutex::new(frontend_for(&p, &backend)?),
         diag: Mutex::new(Diagnostics::new()),
         queue: Mutex::new(FrameQueue::new(p.max_queue)),
         ready: Condvar::new(),
@@ -129,7 +129,22 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("subscribing {name}: {e:?}"))
     };
     let image_sub = sub(&mut node, &p.topics.image)?;
-    let flow_sub = sub(&mut node, &p.topics.flow)?;
+    // Built-in flow: no flow subscription; optionally the computed flow is published instead.
+    let builtin = p.flow.builtin().is_some();
+    let flow_sub = if builtin {
+        None
+    } else {
+        Some(sub(&mut node, &p.topics.flow)?)
+    };
+    let flow_pub: Option<Arc<Publisher<Image>>> = if builtin && p.flow.publish {
+        let t = dds::topic::<Image>(&node, &p.topics.flow, &out_qos)?;
+        Some(Arc::new(
+            node.create_publisher(&t, Some(out_qos.clone()))
+                .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.flow))?,
+        ))
+    } else {
+        None
+    };
     let info_topic = dds::topic::<CameraInfo>(&node, &p.topics.camera_info, &in_qos)?;
     let info_sub: Subscription<CameraInfo> = node
         .create_subscription(&info_topic, Some(in_qos.clone()))
@@ -162,11 +177,12 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
 
     let in_bag_qos = bag_qos(p.qos.input, p.qos.depth);
     let mut tasks = Vec::new();
-    for (sub, topic, is_flow) in [
-        (image_sub, p.topics.image.clone(), false),
-        (flow_sub, p.topics.flow.clone(), true),
-    ] {
+    let subs = std::iter::once((image_sub, p.topics.image.clone(), false))
+        .chain(flow_sub.map(|s| (s, p.topics.flow.clone(), true)));
+    for (sub, topic, is_flow) in subs {
         let (shared, rec, in_bag_qos) = (shared.clone(), rec.clone(), in_bag_qos.clone());
+        let (flow_pub, flow_topic) = (flow_pub.clone(), p.topics.flow.clone());
+        let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
         tasks.push(tokio::spawn(async move {
             let mut stream = std::pin::pin!(sub.async_stream());
             while let Some(r) = stream.next().await {
@@ -176,15 +192,24 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                         if let Some(rec) = &rec {
                             rec.send(&topic, in_bag_qos.clone(), now_ns(), &msg);
                         }
-                        let frame = {
+                        let (frame, estimated) = {
                             let mut front = lock(&shared.front);
                             let mut diag = lock(&shared.diag);
-                            if is_flow {
+                            let frame = if is_flow {
                                 front.flow_in(msg, received, &mut diag)
                             } else {
                                 front.image_in(msg, received, &mut diag)
-                            }
+                            };
+                            (frame, front.take_estimated_flow())
                         };
+                        if let (Some(flow), Some(publisher)) = (estimated, &flow_pub) {
+                            if let Some(rec) = &rec {
+                                rec.send(&flow_topic, out_bag_qos.clone(), now_ns(), &flow);
+                            }
+                            if let Err(e) = publisher.publish(flow) {
+                                tracing::warn!("publishing {flow_topic}: {e:?}");
+                            }
+                        }
                         if let Some(f) = frame {
                             let mut diag = lock(&shared.diag);
                             lock(&shared.queue).push(f, &mut diag);
@@ -272,7 +297,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         node = %format!("{}/{}", p.namespace.trim_end_matches('/'), p.node_name),
         range = ?dds::effective_range(&p),
         image = %p.topics.image,
-        flow = %p.topics.flow,
+        flow = %if builtin { "built in (DIS)".to_string() } else { p.topics.flow.clone() },
         "node running"
     );
     wait_for_stop(opts.duration, &shared.fatal_now).await?;
