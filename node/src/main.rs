@@ -48,6 +48,9 @@ enum Command {
     /// Replay a bag through the node's pipeline (no DDS) into an output bag; optionally
     /// compare its forecasts with a golden bag and exit non-zero on regression.
     Replay(ReplayArgs),
+    /// Compute optical flow from a bag's images (OpenCV DIS): writes a copy of BAG whose flow
+    /// topic holds it, every other topic as it was.
+    Flow(FlowArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -73,6 +76,36 @@ enum BenchCommand {
         /// Horizon to time.
         #[arg(long, default_value_t = 5)]
         k: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Built-in optical flow (DIS) against the renderer's exact flow on held-out drives:
+    /// end-point error and time per frame, per preset and working width, next to zero flow.
+    Flow {
+        /// Image sizes, WxH.
+        #[arg(long, value_delimiter = ',', default_value = "128x64,256x128,512x256")]
+        sizes: Vec<String>,
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "ultrafast,fast,medium"
+        )]
+        presets: Vec<defnet::flow::Preset>,
+        /// Working widths to try (0: the image's own width).
+        #[arg(long, value_delimiter = ',', default_value = "0,128")]
+        working_widths: Vec<u32>,
+        /// Test-split scenes of the dataset seed, and frame pairs per scene.
+        #[arg(long, default_value_t = 6)]
+        scenes: usize,
+        #[arg(long, default_value_t = 4)]
+        pairs: usize,
+        #[arg(long, default_value_t = 2000)]
+        seed: u64,
+        /// Also write the image pairs here (pairs_WxH.bin) for tests/interop/cv2_dis.py.
+        #[arg(long)]
+        dump: Option<PathBuf>,
         /// Also write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -234,6 +267,49 @@ fn probe(args: ProbeArgs) -> Result<()> {
 }
 
 #[derive(Args)]
+struct FlowArgs {
+    /// Input bag (folder with metadata.yaml, or an .mcap file).
+    bag: PathBuf,
+    /// Output bag (`.mcap` file or a folder).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = defnet::topics::IMAGE)]
+    image_topic: String,
+    /// Written with the flow; the input's own topic of this name is replaced.
+    #[arg(long, default_value = defnet::topics::FLOW)]
+    flow_topic: String,
+    /// DIS preset (default: the node's `flow.preset`).
+    #[arg(long, value_enum)]
+    preset: Option<defnet::flow::Preset>,
+    /// Shrink wider images to this before DIS, pixels; 0: the image's size (default: the
+    /// node's `flow.working_width`).
+    #[arg(long)]
+    working_width: Option<u32>,
+    /// A longer time between consecutive images gives the later one no flow, seconds.
+    #[arg(long, default_value_t = 1.0)]
+    max_gap_s: f64,
+}
+
+fn flow(a: FlowArgs) -> Result<()> {
+    let d = defnet::pipeline::params::FlowParams::default();
+    let o = defnet::flow::bag::RewriteOptions {
+        image_topic: a.image_topic,
+        flow_topic: a.flow_topic,
+        dis: defnet::flow::DisOptions {
+            preset: a.preset.unwrap_or(d.preset),
+            working_width: a.working_width.unwrap_or(d.working_width),
+        },
+        max_gap_ns: (a.max_gap_s * 1e9) as i64,
+    };
+    let s = defnet::flow::bag::rewrite_with_flow(&a.bag, &a.out, &o)?;
+    println!(
+        "{} images: {} flow fields written to {} ({} without a predecessor, {} unreadable); {} messages copied, {} flow messages replaced",
+        s.images, s.flows, a.out.display(), s.restarts, s.unreadable, s.copied, s.replaced
+    );
+    Ok(())
+}
+
+#[derive(Args)]
 struct ReplayArgs {
     /// Input bag (folder or .mcap) with image, flow and camera_info topics.
     bag: PathBuf,
@@ -323,6 +399,10 @@ struct EvalArgs {
     /// Which split of a dataset with a manifest: choose settings on `val`, read `test` once.
     #[arg(long, default_value = "test")]
     split: String,
+    /// Flow input: `exact` (the bags' flow topic) or `builtin` (DIS on their images, the
+    /// node's `flow.*` defaults).
+    #[arg(long, value_enum, default_value = "topic")]
+    flow: defnet::flow::FlowSource,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -346,6 +426,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.viz.as_deref(),
         args.camera_height,
         &args.split,
+        args.flow,
     )?;
     let table = &ev.table;
     println!(
@@ -480,6 +561,10 @@ struct TrainArgs {
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
+    /// Flow input (and flow-consistency target): `exact` (the bags' flow topic) or `builtin`
+    /// (DIS on their images with the node's `flow.*` defaults), as the node will see it.
+    #[arg(long, value_enum, default_value = "topic")]
+    flow: defnet::flow::FlowSource,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -528,6 +613,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.use_flow = !args.no_flow;
         o.automask = !args.no_automask;
         o.flow_noise = args.flow_noise;
+        o.flow_source = args.flow;
         o.flow_consistency = args.flow_consistency;
         o.flow_automask = !args.no_flow_automask;
         o.prior_weight = args.prior_weight;
@@ -763,6 +849,7 @@ fn main() -> Result<()> {
         Command::Eval(args) => eval(args)?,
         Command::Node(args) => node(args)?,
         Command::Probe(args) => probe(args)?,
+        Command::Flow(args) => flow(args)?,
         Command::Replay(args) => {
             if !replay(args)? {
                 std::process::exit(1);
@@ -797,6 +884,50 @@ fn main() -> Result<()> {
                 k,
             })?;
             println!("{}", defnet::bench::node::markdown(&rows));
+            if let Some(j) = json {
+                std::fs::write(&j, serde_json::to_string_pretty(&rows)?)?;
+            }
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Flow {
+                    sizes,
+                    presets,
+                    working_widths,
+                    scenes,
+                    pairs,
+                    seed,
+                    dump,
+                    json,
+                },
+        } => {
+            let sizes = sizes
+                .iter()
+                .map(|s| {
+                    let (w, h) = s.split_once('x').context("sizes are WxH")?;
+                    Ok((w.parse()?, h.parse()?))
+                })
+                .collect::<Result<Vec<(u32, u32)>>>()?;
+            let configs = presets
+                .iter()
+                .flat_map(|&preset| {
+                    working_widths
+                        .iter()
+                        .map(move |&working_width| defnet::flow::DisOptions {
+                            preset,
+                            working_width,
+                        })
+                })
+                .collect();
+            let rows = defnet::bench::flow::bench_flow(&defnet::bench::flow::FlowBenchOptions {
+                sizes,
+                configs,
+                scenes,
+                pairs,
+                seed,
+                dump,
+            })?;
+            println!("{}", defnet::bench::flow::markdown(&rows));
             if let Some(j) = json {
                 std::fs::write(&j, serde_json::to_string_pretty(&rows)?)?;
             }

@@ -5,6 +5,7 @@
 use super::config::ModelConfig;
 use super::preprocess::{flow_tensor, image_tensor, k_tensor, scaled_intrinsics};
 use crate::bag::{BagReader, MessageFilter};
+use crate::flow::{DisFlow, DisOptions, FlowStage, StageOutcome};
 use crate::topics;
 use anyhow::{bail, Context, Result};
 use defnet_msgs::image::Encoding;
@@ -64,8 +65,23 @@ fn pose_of(tf: &TFMessage) -> Option<Isometry3<f64>> {
 /// Loads one bag as a sequence at the model's resolution. Frames need an image and a flow
 /// field with the same stamp, and take the camera pose of that stamp when /tf has one.
 pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Result<Sequence> {
+    load_sequence_with(bag, cfg, labels, None)
+}
+
+/// [`load_sequence`], with the flow computed from consecutive images by DIS when `builtin`
+/// is given (the bag's flow topic is then not read, and its first image, which has no
+/// predecessor, is no frame), as the node does with `flow.source: builtin`.
+pub fn load_sequence_with(
+    bag: &Path,
+    cfg: &ModelConfig,
+    labels: DepthLabels,
+    builtin: Option<DisOptions>,
+) -> Result<Sequence> {
     let reader = BagReader::open(bag)?;
-    let mut wanted = vec![topics::IMAGE, topics::FLOW, topics::TF, topics::CAMERA_INFO];
+    let mut wanted = vec![topics::IMAGE, topics::TF, topics::CAMERA_INFO];
+    if builtin.is_none() {
+        wanted.push(topics::FLOW);
+    }
     if labels == DepthLabels::Load {
         wanted.push(topics::DEPTH_GT);
     }
@@ -98,6 +114,9 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
             topics::CAMERA_INFO if info.is_none() => info = Some(msg.decode()?),
             _ => {}
         }
+    }
+    if let Some(o) = builtin {
+        flows = builtin_flows(&images, o).with_context(|| format!("{}", bag.display()))?;
     }
     let info = info.with_context(|| format!("{}: no {}", bag.display(), topics::CAMERA_INFO))?;
     let (sw, sh) = (info.width, info.height);
@@ -143,6 +162,18 @@ pub fn load_sequence(bag: &Path, cfg: &ModelConfig, labels: DepthLabels) -> Resu
         k,
         source_size: (sw, sh),
     })
+}
+
+/// DIS flow of each image from its predecessor, keyed by the later image's stamp.
+fn builtin_flows(images: &BTreeMap<i64, Image>, o: DisOptions) -> Result<BTreeMap<i64, Image>> {
+    let mut stage = FlowStage::new(DisFlow::new(o)?);
+    let mut flows = BTreeMap::new();
+    for (stamp, image) in images {
+        if let StageOutcome::Flow(f) = stage.push(image, i64::MAX)? {
+            flows.insert(*stamp, f);
+        }
+    }
+    Ok(flows)
 }
 
 impl Sequence {

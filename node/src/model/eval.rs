@@ -3,7 +3,9 @@
 //! median scaling and, separately, in metric scale (raw output of odometry-trained models).
 
 use super::config::ModelConfig;
-use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
+use super::data::{
+    dataset_bags, load_sequence, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
+};
 use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, DeFNet, Oracle};
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
@@ -473,6 +475,7 @@ pub fn evaluate(
     viz: Option<&Path>,
     camera_height: f64,
     split: &str,
+    flow: crate::flow::FlowSource,
 ) -> Result<Evaluation> {
     let (_ovs, oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
     // Learned-pose models give depth up to scale: their metric rows use the camera height.
@@ -489,7 +492,7 @@ pub fn evaluate(
     let mut per_scene: SceneTable = BTreeMap::new();
     let mut planner: BTreeMap<(String, String), PlannerView> = BTreeMap::new();
     for bag in &bags {
-        let seq = load_sequence(bag, &cfg, DepthLabels::Load)?;
+        let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, super::train::dis_of(flow))?;
         let mut local: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
         let n = seq.frames.len();
         tch::no_grad(|| -> Result<()> {

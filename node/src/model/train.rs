@@ -3,11 +3,12 @@
 //! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
 
 use super::config::{ModelConfig, Preset};
-use super::data::{dataset_bags, load_sequence, relative_pose, window, DepthLabels, Sequence};
+use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
 use super::geometry::rigid_flow;
 use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
 use super::pose::{PoseNet, PoseNetOptions};
+use crate::flow::FlowSource;
 use anyhow::{Context, Result};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -139,8 +140,26 @@ pub struct TrainOptions {
     /// of the observed frame t+k (self-supervised like the distillation).
     #[serde(default)]
     pub feature_loss: f64,
+    /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
+    /// topic, or DIS on their images with the node's default settings (`flow.*`).
+    /// Files from before it: the topic.
+    #[serde(default = "topic_flow")]
+    pub flow_source: FlowSource,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
+}
+
+fn topic_flow() -> FlowSource {
+    FlowSource::Topic
+}
+
+/// The DIS settings of `source` for training and evaluation: the node's defaults.
+pub fn dis_of(source: FlowSource) -> Option<crate::flow::DisOptions> {
+    crate::pipeline::params::FlowParams {
+        source,
+        ..Default::default()
+    }
+    .builtin()
 }
 
 /// Default of [`TrainOptions::flow_consistency`].
@@ -200,6 +219,7 @@ impl TrainOptions {
             } else {
                 0.0
             },
+            flow_source: FlowSource::Topic,
             resume: false,
         }
     }
@@ -584,7 +604,7 @@ pub fn train(
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
     let seqs: Vec<Sequence> = bags
         .iter()
-        .map(|b| load_sequence(b, &cfg, DepthLabels::Never))
+        .map(|b| load_sequence_with(b, &cfg, DepthLabels::Never, dis_of(opt.flow_source)))
         .collect::<Result<_>>()?;
     if opt.pose_source == PoseSource::Odometry {
         if let Some((bag, _)) = bags.iter().zip(&seqs).find(|(_, s)| !s.has_poses()) {
