@@ -203,7 +203,13 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
                     .map_err(|e| anyhow!("publisher {t}: {e:?}"))
             };
         let pi = pub_of(&mut node, &p.topics.image)?;
-        let pf = pub_of(&mut node, &p.topics.flow)?;
+        // With the built-in flow the node subscribes to no flow: images and camera_info only.
+        let builtin = p.flow.builtin().is_some();
+        let pf = if builtin {
+            None
+        } else {
+            Some(pub_of(&mut node, &p.topics.flow)?)
+        };
         let ti = dds::topic::<CameraInfo>(&node, &p.topics.camera_info, &in_qos)?;
         let pc: ros2_client::Publisher<CameraInfo> = node
             .create_publisher(&ti, Some(in_qos.clone()))
@@ -228,7 +234,9 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
         }
         tokio::time::timeout(Duration::from_secs(60), async {
             pi.wait_for_subscription(&node).await;
-            pf.wait_for_subscription(&node).await;
+            if let Some(pf) = &pf {
+                pf.wait_for_subscription(&node).await;
+            }
             pc.wait_for_subscription(&node).await;
         })
         .await
@@ -236,6 +244,8 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
         tokio::time::sleep(Duration::from_millis(500)).await;
 
         let span = frames.len();
+        // Frames before the first forecast (the built-in flow has none for the first).
+        let first_forecast = if builtin { 10usize } else { 9 };
         let mut out = Vec::new();
         // A warm-up run (discarded), then each rate.
         let mut runs: Vec<(f64, usize, bool)> = vec![(10.0, 20, false)];
@@ -259,12 +269,14 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
                 ci.header.stamp = stamp;
                 let _ = pc.publish(ci);
                 let _ = pi.publish(img);
-                let _ = pf.publish(fl);
+                if let Some(pf) = &pf {
+                    let _ = pf.publish(fl);
+                }
                 sent.push(stamp.as_nanos());
                 if rate <= 0.0 {
                     // Flat out, closed loop: the next frame goes as soon as this one's forecast
                     // is back (window-filling frames have none: a short pause).
-                    if i < 9 {
+                    if i < first_forecast {
                         tokio::time::sleep(Duration::from_millis(30)).await;
                         continue;
                     }
@@ -292,7 +304,7 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
             if !keep {
                 continue;
             }
-            let window = 9usize;
+            let window = first_forecast;
             let expected = n.saturating_sub(window);
             let d = dds_arrivals.lock().map(|a| a.clone()).unwrap_or_default();
             let i = ipc_arrivals.lock().map(|a| a.clone()).unwrap_or_default();
