@@ -362,12 +362,20 @@ fn params_files_are_validated() {
             "a:\n  ros__parameters: {}\nb:\n  ros__parameters: {}\n",
             "exactly one node",
         ),
+        (
+            "defnet:\n  ros__parameters:\n    flow.publish: true\n",
+            "flow.publish: only with flow.source builtin",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    flow: {source: dis}\n",
+            "unknown variant `dis`",
+        ),
     ] {
         let e = format!("{:#}", NodeParams::from_yaml(text).unwrap_err());
         assert!(e.contains(needle), "{text:?}: {e}");
     }
     // Every shipped config parses, and confines discovery to this host.
-    for f in ["live.yaml", "replay.yaml", "ci.yaml"] {
+    for f in ["live.yaml", "replay.yaml", "ci.yaml", "ci-camera-only.yaml"] {
         let p = NodeParams::from_file(&repo().join("launch-configs").join(f)).unwrap();
         assert_eq!(
             p.discovery.range,
@@ -390,6 +398,16 @@ fn params_files_are_validated() {
     let printed = NodeParams::from_yaml(&String::from_utf8_lossy(&o.stdout)).unwrap();
     let live = NodeParams::from_file(&repo().join("launch-configs/live.yaml")).unwrap();
     assert_eq!(printed, live);
+    // Dotted keys reach the flow group; the live config computes its own flow.
+    let dotted = NodeParams::from_yaml(
+        "defnet:\n  ros__parameters:\n    flow.source: builtin\n    flow.preset: fast\n",
+    )
+    .unwrap();
+    assert_eq!(
+        dotted.flow.builtin().map(|o| o.preset),
+        Some(defnet::flow::Preset::Fast)
+    );
+    assert!(live.flow.builtin().is_some());
 }
 
 #[test]
