@@ -249,6 +249,38 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         r["/defnet/depth/k5"].as_array().unwrap().len(),
         r["/defnet/forecast/k5"].as_array().unwrap().len()
     );
+    // Every depth image has its camera_info: same stamp and frame, the intrinsics of the
+    // 128x64 output (the bag's camera is 128x64 too).
+    let stamps = |topic: &str| -> Vec<i64> {
+        r[topic]
+            .as_array()
+            .unwrap_or_else(|| panic!("{topic} in the report"))
+            .iter()
+            .map(|m| m["stamp_ns"].as_i64().unwrap())
+            .collect()
+    };
+    let depth_stamps = stamps("/defnet/depth/k5");
+    assert!(!depth_stamps.is_empty());
+    assert_eq!(stamps("/defnet/depth/k5/camera_info"), depth_stamps);
+    let bag_info = defnet::replay::load_frames(&repo().join("bags/sample"))
+        .unwrap()
+        .0;
+    for ci in r["/defnet/depth/k5/camera_info"].as_array().unwrap() {
+        assert_eq!(ci["frame_id"], "camera_optical_frame");
+        assert_eq!(
+            (ci["width"].as_u64(), ci["height"].as_u64()),
+            (Some(128), Some(64))
+        );
+        let k: Vec<f64> = ci["k"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        for (got, want) in k.iter().zip(bag_info.k) {
+            assert!((got - want).abs() < 1e-9, "{k:?} against {:?}", bag_info.k);
+        }
+    }
     // Diagnostics counted the malformed samples.
     assert_eq!(last["malformed_cdr"], "3", "{last}\n{node_log}");
     assert!(diags

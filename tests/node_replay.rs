@@ -280,6 +280,54 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
         seen += 1;
     }
     assert_eq!(seen, 11);
+    // Each depth image has a camera_info of its stamp and size: at camera resolution the
+    // camera's own intrinsics, at model resolution (128x64) the same view rescaled.
+    let info_of = |bag: &Path, topic: &str| -> Vec<CameraInfo> {
+        BagReader::open(bag)
+            .unwrap()
+            .messages(MessageFilter::all().topics([topic]))
+            .map(|m| m.unwrap().decode().unwrap())
+            .collect()
+    };
+    let camera = &info_of(&bag, "/camera/camera_info")[0];
+    let depth_stamps: Vec<i64> = BagReader::open(&out)
+        .unwrap()
+        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+        .map(|m| {
+            m.unwrap()
+                .decode::<Image>()
+                .unwrap()
+                .header
+                .stamp
+                .as_nanos()
+        })
+        .collect();
+    let infos = info_of(&out, "/defnet/depth/k5/camera_info");
+    let info_stamps: Vec<i64> = infos.iter().map(|i| i.header.stamp.as_nanos()).collect();
+    assert_eq!(info_stamps, depth_stamps);
+    for i in &infos {
+        assert_eq!((i.width, i.height), (200, 96));
+        assert_eq!(i.k, camera.k);
+        assert_eq!(i.header.frame_id, camera.header.frame_id);
+    }
+    p.output_resolution = OutputResolution::Model;
+    let out_model = dir.path().join("out_model.mcap");
+    let opts = ReplayOptions {
+        out: out_model.clone(),
+        rate: None,
+        outputs_only: true,
+    };
+    replay(&bag, &p, &opts).unwrap();
+    let (fx, fy, cx, cy) = camera.intrinsics();
+    let want =
+        defnet::model::preprocess::rescale_intrinsics([fx, fy, cx, cy], (200, 96), (128, 64));
+    for i in info_of(&out_model, "/defnet/depth/k5/camera_info") {
+        assert_eq!((i.width, i.height), (128, 64));
+        let (gx, gy, gcx, gcy) = i.intrinsics();
+        for (g, w) in [gx, gy, gcx, gcy].iter().zip(want) {
+            assert!((g - w).abs() < 1e-9, "{:?} against {want:?}", i.k);
+        }
+    }
     // Targets t+5 inside the bag: frames 10..15 of 20.
     let (m, n) = s.accuracy[&5];
     assert_eq!(n, 6);
@@ -304,6 +352,7 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     for (topic, n) in [
         ("/defnet/forecast/k5", 61),
         ("/defnet/depth/k10", 61),
+        ("/defnet/depth/k10/camera_info", 61),
         ("/camera/image_raw", 70),
     ] {
         assert_eq!(r["rosbags"][topic], n, "{r}");
@@ -316,6 +365,10 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     assert_eq!(
         r["types"]["/diagnostics"],
         "diagnostic_msgs/msg/DiagnosticArray"
+    );
+    assert_eq!(
+        r["types"]["/defnet/depth/k5/camera_info"],
+        "sensor_msgs/msg/CameraInfo"
     );
 }
 

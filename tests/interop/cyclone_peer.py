@@ -178,6 +178,8 @@ def serve(args):
         "/defnet/forecast/k5": DataReader(dp, Topic(dp, "rt/defnet/forecast/k5", DepthForecast), qos=qos(False, 50)),
         "/defnet/forecast/k10": DataReader(dp, Topic(dp, "rt/defnet/forecast/k10", DepthForecast), qos=qos(False, 50)),
         "/defnet/depth/k5": DataReader(dp, Topic(dp, "rt/defnet/depth/k5", Image), qos=qos(False, 50)),
+        "/defnet/depth/k5/camera_info": DataReader(
+            dp, Topic(dp, "rt/defnet/depth/k5/camera_info", CameraInfo), qos=qos(False, 50)),
         "/diagnostics": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=qos(True, 50)),
     }
     received = {k: [] for k in readers}
@@ -191,6 +193,12 @@ def serve(args):
                     st = s.status[0]
                     received[name].append({"level": int(st.level), "message": st.message,
                                            "values": {kv.key: kv.value for kv in st.values}})
+                    continue
+                if name.endswith("/camera_info"):
+                    received[name].append({
+                        "stamp_ns": s.header.stamp.sec * 10**9 + s.header.stamp.nanosec,
+                        "frame_id": s.header.frame_id, "width": s.width, "height": s.height,
+                        "k": [float(x) for x in s.k], "p": [float(x) for x in s.p]})
                     continue
                 img = s.depth if name.startswith("/defnet/forecast") else s
                 depths = [x for x in memoryview(bytes(img.data)).cast("f")]

@@ -4,7 +4,7 @@
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::{DepthForecast, ScaleMode};
 use defnet_msgs::image::Encoding;
-use defnet_msgs::sensor_msgs::Image;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image};
 use defnet_msgs::std_msgs::Header;
 use std::sync::Arc;
 use tch::Tensor;
@@ -83,6 +83,18 @@ impl ForecastOutput {
             step: self.width * 4,
             data,
         }
+    }
+
+    /// `sensor_msgs/CameraInfo` of the depth image: the same stamp (the target time) and frame
+    /// id, the pinhole intrinsics at the output resolution (ROS pixel-centre convention), no
+    /// distortion, so depth_image_proc or RViz2's DepthCloud can back-project it.
+    pub fn camera_info_msg(&self) -> CameraInfo {
+        let header = Header {
+            stamp: Time::from_nanos(self.target_stamp_ns()),
+            frame_id: self.frame_id.clone(),
+        };
+        let [fx, fy, cx, cy] = self.intrinsics;
+        CameraInfo::pinhole(header, self.width, self.height, fx, fy, cx, cy)
     }
 
     /// `defnet_msgs/DepthForecast` wrapping [`ForecastOutput::image_msg`].

@@ -53,6 +53,18 @@ pub enum QosParam {
     Reliable,
 }
 
+impl QosParam {
+    /// The QoS profile a bag records for topics of this kind (`offered_qos_profiles`).
+    pub fn bag_profile(self, depth: usize) -> crate::bag::QosProfile {
+        match self {
+            QosParam::SensorData => crate::bag::QosProfile::sensor_data(),
+            QosParam::Reliable => {
+                crate::bag::QosProfile::reliable(u32::try_from(depth).unwrap_or(u32::MAX))
+            }
+        }
+    }
+}
+
 /// DDS discovery range (as `ROS_AUTOMATIC_DISCOVERY_RANGE`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -99,6 +111,11 @@ impl TopicParams {
     pub fn depth(&self, k: usize) -> String {
         format!("{}/k{k}", self.depth_prefix)
     }
+    /// CameraInfo of the depth images of horizon `k`: `<depth topic>/camera_info`, as
+    /// image_transport pairs them.
+    pub fn depth_camera_info(&self, k: usize) -> String {
+        format!("{}/camera_info", self.depth(k))
+    }
     /// DepthForecast topic of horizon `k`.
     pub fn forecast(&self, k: usize) -> String {
         format!("{}/k{k}", self.forecast_prefix)
@@ -111,7 +128,10 @@ impl TopicParams {
 pub struct QosParams {
     /// Subscriptions to image, flow and camera_info.
     pub input: QosParam,
-    /// Forecast publishers.
+    /// Forecast publishers. `sensor_data` (the default) is not matched by RELIABLE
+    /// subscribers (RViz2's default); `reliable` serves both kinds, but RustDDS 0.15 then
+    /// keeps every sample that a matched best-effort reader never acknowledges, up to 8192
+    /// per writer (README, The node: Topics).
     pub output: QosParam,
     /// History depth of every reader and writer.
     pub depth: usize,

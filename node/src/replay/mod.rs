@@ -104,25 +104,25 @@ impl ReplaySummary {
 /// Output topics in a bag.
 struct OutputTopics {
     depth: BTreeMap<usize, TopicId>,
+    camera_info: BTreeMap<usize, TopicId>,
     forecast: BTreeMap<usize, TopicId>,
     diagnostics: TopicId,
 }
 
 fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
+    let qos = || p.qos.output.bag_profile(p.qos.depth);
     let mut depth = BTreeMap::new();
+    let mut camera_info = BTreeMap::new();
     let mut forecast = BTreeMap::new();
     for &k in &p.horizons {
-        depth.insert(
+        camera_info.insert(
             k,
-            w.add_topic(&p.topics.depth(k), Image::TYPE, QosProfile::sensor_data())?,
+            w.add_topic(&p.topics.depth_camera_info(k), CameraInfo::TYPE, qos())?,
         );
+        depth.insert(k, w.add_topic(&p.topics.depth(k), Image::TYPE, qos())?);
         forecast.insert(
             k,
-            w.add_topic(
-                &p.topics.forecast(k),
-                DepthForecast::TYPE,
-                QosProfile::sensor_data(),
-            )?,
+            w.add_topic(&p.topics.forecast(k), DepthForecast::TYPE, qos())?,
         );
     }
     let diagnostics = w.add_topic(
@@ -132,6 +132,7 @@ fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
     )?;
     Ok(OutputTopics {
         depth,
+        camera_info,
         forecast,
         diagnostics,
     })
@@ -251,7 +252,8 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
     let outputs = add_outputs(&mut writer, params)?;
     // Built-in flow with flow.publish: the computed flow replaces the bag's own on that topic.
     let flow_out = if params.flow.builtin().is_some() && params.flow.publish {
-        Some(writer.add_topic(&params.topics.flow, Image::TYPE, QosProfile::sensor_data())?)
+        let qos = params.qos.output.bag_profile(params.qos.depth);
+        Some(writer.add_topic(&params.topics.flow, Image::TYPE, qos)?)
     } else {
         None
     };
@@ -315,6 +317,7 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
         }
         for f in &out {
             let img = f.image_msg();
+            writer.write(outputs.camera_info[&f.k], log, &f.camera_info_msg())?;
             writer.write(outputs.depth[&f.k], log, &img)?;
             writer.write(outputs.forecast[&f.k], log, &f.forecast_msg_with(img))?;
             accuracy.forecast(f);

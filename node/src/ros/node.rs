@@ -63,13 +63,6 @@ fn now_ns() -> u64 {
         .unwrap_or(0)
 }
 
-fn bag_qos(q: QosParam, depth: usize) -> BagQos {
-    match q {
-        QosParam::SensorData => BagQos::sensor_data(),
-        QosParam::Reliable => BagQos::reliable(depth as u32),
-    }
-}
-
 /// Environment variable for tests: the model thread panics at this frame (1-based), as a
 /// libtorch error would, to exercise `on_model_failure`.
 pub const INJECT_PANIC_ENV: &str = "DEFNET_TEST_MODEL_PANIC_AT_FRAME";
@@ -160,7 +153,11 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         let pf: Publisher<DepthForecast> = node
             .create_publisher(&tf, Some(out_qos.clone()))
             .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.forecast(k)))?;
-        outputs.insert(k, (pi, pf));
+        let tc = dds::topic::<CameraInfo>(&node, &p.topics.depth_camera_info(k), &out_qos)?;
+        let pc: Publisher<CameraInfo> = node
+            .create_publisher(&tc, Some(out_qos.clone()))
+            .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.depth_camera_info(k)))?;
+        outputs.insert(k, (pi, pf, pc));
     }
     let diag_qos = dds::qos(QosParam::Reliable, 10);
     let td = dds::topic::<DiagnosticArray>(&node, &p.topics.diagnostics, &diag_qos)?;
@@ -175,14 +172,14 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
             .spawn(move || model_thread(supervisor, outputs, shared, &p, rec))?
     };
 
-    let in_bag_qos = bag_qos(p.qos.input, p.qos.depth);
+    let in_bag_qos = p.qos.input.bag_profile(p.qos.depth);
     let mut tasks = Vec::new();
     let subs = std::iter::once((image_sub, p.topics.image.clone(), false))
         .chain(flow_sub.map(|s| (s, p.topics.flow.clone(), true)));
     for (sub, topic, is_flow) in subs {
         let (shared, rec, in_bag_qos) = (shared.clone(), rec.clone(), in_bag_qos.clone());
         let (flow_pub, flow_topic) = (flow_pub.clone(), p.topics.flow.clone());
-        let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
+        let out_bag_qos = p.qos.output.bag_profile(p.qos.depth);
         tasks.push(tokio::spawn(async move {
             let mut stream = std::pin::pin!(sub.async_stream());
             while let Some(r) = stream.next().await {
@@ -357,7 +354,15 @@ async fn wait_for_stop(duration: Option<Duration>, fatal: &tokio::sync::Notify) 
     Ok(())
 }
 
-type OutputPublishers = BTreeMap<usize, (Publisher<Image>, Publisher<DepthForecast>)>;
+/// Per horizon: depth image, DepthForecast and the depth image's CameraInfo.
+type OutputPublishers = BTreeMap<
+    usize,
+    (
+        Publisher<Image>,
+        Publisher<DepthForecast>,
+        Publisher<CameraInfo>,
+    ),
+>;
 
 fn model_thread(
     mut supervisor: Supervisor,
@@ -381,7 +386,7 @@ fn model_thread(
     } else {
         None
     };
-    let out_bag_qos = bag_qos(p.qos.output, p.qos.depth);
+    let out_bag_qos = p.qos.output.bag_profile(p.qos.depth);
     let mut reported_failures = 0;
     loop {
         let frames = {
@@ -415,13 +420,24 @@ fn model_thread(
             }
         }
         for f in &done.outputs {
-            if let Some((pi, pf)) = outputs.get(&f.k) {
+            if let Some((pi, pf, pc)) = outputs.get(&f.k) {
                 let img = f.image_msg();
                 let fc = f.forecast_msg_with(img.clone());
+                let info = f.camera_info_msg();
                 if let Some(rec) = &rec {
                     let t = now_ns();
                     rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
                     rec.send(&p.topics.forecast(f.k), out_bag_qos.clone(), t, &fc);
+                    rec.send(
+                        &p.topics.depth_camera_info(f.k),
+                        out_bag_qos.clone(),
+                        t,
+                        &info,
+                    );
+                }
+                // The camera_info first: a consumer pairing by stamp has it when the image comes.
+                if let Err(e) = pc.publish(info) {
+                    tracing::warn!("publishing {}: {e:?}", p.topics.depth_camera_info(f.k));
                 }
                 if let Err(e) = pi.publish(img) {
                     tracing::warn!("publishing {}: {e:?}", p.topics.depth(f.k));
