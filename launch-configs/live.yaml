@@ -7,6 +7,7 @@ defnet:
     weights: models
     device: auto            # cuda when available, else cpu
     precision: f32          # bf16 on CPU or CUDA, f16 on CUDA only
+    cpu_threads: 1          # libtorch CPU threads (0: one per core); 1 halved latency on 2 cores
     horizons: [5, 10]
     output_resolution: camera
     scale_mode: auto        # the shipped weights are odometry-trained: metres

@@ -72,6 +72,10 @@ pub fn model_id(weights: &std::path::Path, k: usize, forecaster: &Forecaster) ->
 /// Loads the weights `p` names and builds the model side.
 pub fn load_backend(p: &NodeParams) -> Result<Backend> {
     let device = device_of(p)?;
+    if p.cpu_threads > 0 {
+        // Process-wide in libtorch: the node runs one model, so this is its setting.
+        tch::set_num_threads(i32::try_from(p.cpu_threads).unwrap_or(i32::MAX));
+    }
     let mut forecaster = Forecaster::load(&p.weights, &p.horizons, device, p.precision)
         .with_context(|| format!("loading weights from {}", p.weights.display()))?;
     let (w0, s0) = (forecaster.config.window, forecaster.config.stride);

@@ -300,6 +300,10 @@ pub struct NodeParams {
     pub device: DeviceParam,
     /// f32, bf16, or f16 (CUDA only).
     pub precision: Precision,
+    /// libtorch's CPU threads for the model (intra-op); 0 keeps libtorch's default (one per
+    /// core). 1 by default: on 2 cores, two model threads competing with DDS doubled the
+    /// live node's latency (README, The node: Benchmark).
+    pub cpu_threads: usize,
     /// Forecast horizons, frames; each needs its weights.
     pub horizons: Vec<usize>,
     /// Past frames per window; 0 takes the weights' value.
@@ -342,6 +346,7 @@ impl Default for NodeParams {
             weights: PathBuf::from("models"),
             device: DeviceParam::Auto,
             precision: Precision::F32,
+            cpu_threads: 1,
             horizons: vec![5, 10],
             window: 0,
             stride: 0,
@@ -436,6 +441,9 @@ impl NodeParams {
         }
         if !(self.diagnostics_period_s >= 1e-3 && self.diagnostics_period_s <= 3600.0) {
             return bad("diagnostics_period_s: must be in [0.001, 3600]");
+        }
+        if self.cpu_threads > 1024 {
+            return bad("cpu_threads: at most 1024");
         }
         if self.horizons.iter().any(|&k| k > 1000) || self.window > 1000 || self.stride > 1000 {
             return bad("horizons, window and stride: at most 1000 frames");
