@@ -6,6 +6,7 @@ defnet:
     weights: models
     device: auto
     precision: f32
+    cpu_threads: 0          # replay runs alone: libtorch's default, one thread per core
     horizons: [5, 10]
     output_resolution: model
     scale_mode: auto
