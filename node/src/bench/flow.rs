@@ -53,21 +53,6 @@ struct Pair {
     moving: Vec<bool>,
 }
 
-fn grey(rgb: &[u8], w: u32, h: u32) -> Grey {
-    Grey {
-        width: w,
-        height: h,
-        data: rgb
-            .chunks_exact(3)
-            .map(|p| {
-                (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
-                    .round()
-                    .clamp(0.0, 255.0) as u8
-            })
-            .collect(),
-    }
-}
-
 fn render_pairs(o: &FlowBenchOptions, (w, h): (u32, u32)) -> Vec<Pair> {
     let params = SynthParams {
         width: w,
@@ -94,8 +79,8 @@ fn render_pairs(o: &FlowBenchOptions, (w, h): (u32, u32)) -> Vec<Pair> {
             let next = scene.render(&snap);
             let flow = scene.flow(&prev, &snap);
             out.push(Pair {
-                prev: grey(&prev.rgb, w, h),
-                next: grey(&next.rgb, w, h),
+                prev: Grey::from_rgb8(w, h, &prev.rgb),
+                next: Grey::from_rgb8(w, h, &next.rgb),
                 visible: flow.occluded.iter().map(|&o| o == 0).collect(),
                 moving: prev
                     .hits

@@ -70,27 +70,39 @@ impl Grey {
             Encoding::Bgra8,
             Encoding::Mono8,
         ])?;
-        let data = if layout.encoding == Encoding::Mono8 {
-            image
+        if layout.encoding == Encoding::Mono8 {
+            let data = image
                 .data
                 .chunks_exact(layout.step)
                 .flat_map(|r| r[..image.width as usize].iter().copied())
-                .collect()
-        } else {
-            image
-                .to_rgb8()?
-                .chunks_exact(3)
-                .map(|p| {
-                    let y = 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32;
-                    y.round().clamp(0.0, 255.0) as u8
-                })
-                .collect()
-        };
-        Ok(Grey {
-            width: image.width,
-            height: image.height,
+                .collect();
+            return Ok(Grey {
+                width: image.width,
+                height: image.height,
+                data,
+            });
+        }
+        Ok(Grey::from_rgb8(
+            image.width,
+            image.height,
+            &image.to_rgb8()?,
+        ))
+    }
+
+    /// Luma of tightly packed RGB bytes (`width * height * 3` of them; BT.601 weights).
+    pub fn from_rgb8(width: u32, height: u32, rgb: &[u8]) -> Grey {
+        let data = rgb
+            .chunks_exact(3)
+            .map(|p| {
+                let y = 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32;
+                y.round().clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        Grey {
+            width,
+            height,
             data,
-        })
+        }
     }
 
     fn mat(&self) -> Result<Mat, opencv::Error> {
