@@ -691,12 +691,7 @@ fn in_encoding(img: &Image, enc: Encoding) -> Image {
             .chunks_exact(3)
             .flat_map(|p| [p[2], p[1], p[0]])
             .collect(),
-        Encoding::Mono8 => rgb
-            .chunks_exact(3)
-            .map(|p| {
-                (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32).round() as u8
-            })
-            .collect(),
+        Encoding::Mono8 => defnet::flow::Grey::from_rgb8(img.width, img.height, &rgb).data,
         _ => unreachable!(),
     };
     Image::from_bytes(img.header.clone(), img.width, img.height, enc, data).unwrap()

@@ -96,9 +96,12 @@ enum BenchCommand {
         /// Working widths to try (0: the image's own width).
         #[arg(long, value_delimiter = ',', default_value = "0,128")]
         working_widths: Vec<u32>,
-        /// Test-split scenes of the dataset seed, and frame pairs per scene.
+        /// Scenes of the dataset seed's `--split`, and frame pairs per scene.
         #[arg(long, default_value_t = 6)]
         scenes: usize,
+        /// `val` to choose settings, `test` to report them.
+        #[arg(long, default_value = "test")]
+        split: String,
         #[arg(long, default_value_t = 4)]
         pairs: usize,
         #[arg(long, default_value_t = 2000)]
@@ -895,6 +898,7 @@ fn main() -> Result<()> {
                     presets,
                     working_widths,
                     scenes,
+                    split,
                     pairs,
                     seed,
                     dump,
@@ -925,6 +929,7 @@ fn main() -> Result<()> {
                 scenes,
                 pairs,
                 seed,
+                split,
                 dump,
             })?;
             println!("{}", defnet::bench::flow::markdown(&rows));

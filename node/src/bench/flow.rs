@@ -20,11 +20,13 @@ pub struct FlowBenchOptions {
     pub sizes: Vec<(u32, u32)>,
     /// DIS configurations; working width 0 is the image's own width.
     pub configs: Vec<DisOptions>,
-    /// Held-out (test split) scenes of the dataset seed, and frame pairs per scene.
+    /// Held-out scenes (of `split`) of the dataset seed, and frame pairs per scene.
     pub scenes: usize,
     pub pairs: usize,
-    /// Dataset seed whose test-split scenes are rendered (`defnet synth --seed`).
+    /// Dataset seed whose scenes of `split` are rendered (`defnet synth --seed`).
     pub seed: u64,
+    /// `val` to choose settings, `test` to report them.
+    pub split: String,
     /// Where to write the image pairs for cv2 (one file per size, `<dump>/pairs_WxH.bin`).
     pub dump: Option<PathBuf>,
 }
@@ -61,7 +63,7 @@ fn render_pairs(o: &FlowBenchOptions, (w, h): (u32, u32)) -> Vec<Pair> {
     };
     let seeds = (0u32..)
         .map(|i| sequence_seed(o.seed, i))
-        .filter(|s| split_of(*s) == "test")
+        .filter(|s| split_of(*s) == o.split)
         .take(o.scenes);
     let mut out = Vec::new();
     for seed in seeds {

@@ -126,6 +126,27 @@ impl FlowField {
     }
 }
 
+/// A grey image at an estimator's working size, with the size it came at (pixels).
+pub struct Prepared {
+    size: (u32, u32),
+    mat: Mat,
+}
+
+impl Prepared {
+    /// The image's own size (width, height), pixels.
+    pub fn size(&self) -> (u32, u32) {
+        self.size
+    }
+}
+
+impl std::fmt::Debug for Prepared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Prepared")
+            .field("size", &self.size)
+            .finish()
+    }
+}
+
 /// A DIS estimator (it keeps OpenCV's buffers between frames).
 pub struct DisFlow {
     dis: core::Ptr<video::DISOpticalFlow>,
@@ -168,26 +189,42 @@ impl DisFlow {
         (ww.max(1), wh)
     }
 
-    /// Flow from `prev` to `next` on `prev`'s grid, at their size.
-    pub fn estimate(&mut self, prev: &Grey, next: &Grey) -> Result<FlowField, FlowError> {
-        let size = (prev.width, prev.height);
-        if size != (next.width, next.height) {
-            return Err(FlowError::SizeMismatch(size, (next.width, next.height)));
-        }
-        let (ww, wh) = self.working_size(prev.width, prev.height);
-        let working = |g: &Grey| -> Result<Mat, opencv::Error> {
-            let m = g.mat()?;
-            if (ww, wh) == size {
-                return Ok(m);
-            }
+    /// `g` at the working size, ready for [`DisFlow::estimate_prepared`]: a stream prepares
+    /// each image once and uses it as the next flow's first image too.
+    pub fn prepare(&self, g: &Grey) -> Result<Prepared, FlowError> {
+        let size = (g.width, g.height);
+        let (ww, wh) = self.working_size(g.width, g.height);
+        let m = g.mat()?;
+        let mat = if (ww, wh) == size {
+            m
+        } else {
             let mut out = Mat::default();
             let to = Size::new(ww as i32, wh as i32);
             imgproc::resize(&m, &mut out, to, 0.0, 0.0, imgproc::INTER_AREA)?;
-            Ok(out)
+            out
         };
-        let (a, b) = (working(prev)?, working(next)?);
+        Ok(Prepared { size, mat })
+    }
+
+    /// Flow from `prev` to `next` on `prev`'s grid, at their size.
+    pub fn estimate(&mut self, prev: &Grey, next: &Grey) -> Result<FlowField, FlowError> {
+        let (a, b) = (self.prepare(prev)?, self.prepare(next)?);
+        self.estimate_prepared(&a, &b)
+    }
+
+    /// [`DisFlow::estimate`] of two prepared images (prepared by this estimator).
+    pub fn estimate_prepared(
+        &mut self,
+        prev: &Prepared,
+        next: &Prepared,
+    ) -> Result<FlowField, FlowError> {
+        let size = prev.size;
+        if size != next.size {
+            return Err(FlowError::SizeMismatch(size, next.size));
+        }
+        let (ww, wh) = self.working_size(size.0, size.1);
         let mut flow = Mat::default();
-        self.dis.calc(&a, &b, &mut flow)?;
+        self.dis.calc(&prev.mat, &next.mat, &mut flow)?;
         if (ww, wh) != size {
             let mut up = Mat::default();
             let to = Size::new(size.0 as i32, size.1 as i32);

@@ -10,7 +10,7 @@ pub mod bag;
 pub mod dis;
 pub mod stage;
 
-pub use dis::{DisFlow, DisOptions, FlowError, FlowField, Grey, Preset};
+pub use dis::{DisFlow, DisOptions, FlowError, FlowField, Grey, Prepared, Preset};
 pub use stage::{FlowStage, Restart, StageOutcome};
 
 use serde::{Deserialize, Serialize};

@@ -1,7 +1,7 @@
 //! The built-in flow of one image stream (sans-io): each image is paired with its predecessor,
 //! and the stream restarts where no meaningful predecessor exists.
 
-use super::dis::{DisFlow, FlowError, Grey};
+use super::dis::{DisFlow, FlowError, Grey, Prepared};
 use defnet_msgs::sensor_msgs::Image;
 
 /// Why an image got no flow: the next one will.
@@ -55,7 +55,8 @@ pub enum StageOutcome {
 #[derive(Debug)]
 pub struct FlowStage {
     dis: DisFlow,
-    prev: Option<(i64, Grey)>,
+    /// The previous image's stamp (nanoseconds), prepared once for DIS.
+    prev: Option<(i64, Prepared)>,
 }
 
 impl FlowStage {
@@ -75,14 +76,13 @@ impl FlowStage {
                 return Err(e.into());
             }
         };
+        let size = (grey.width, grey.height);
         let restart = match &self.prev {
             None => Some(Restart::First),
-            Some((_, p)) if (p.width, p.height) != (grey.width, grey.height) => {
-                Some(Restart::Resolution {
-                    from: (p.width, p.height),
-                    to: (grey.width, grey.height),
-                })
-            }
+            Some((_, p)) if p.size() != size => Some(Restart::Resolution {
+                from: p.size(),
+                to: size,
+            }),
             Some((s, _)) if stamp <= *s && s.saturating_sub(stamp) > max_gap_ns => {
                 Some(Restart::JumpBack(s.saturating_sub(stamp)))
             }
@@ -97,14 +97,21 @@ impl FlowStage {
             }
             Some(_) => None,
         };
-        let prev = self.prev.replace((stamp, grey));
+        let next = match self.dis.prepare(&grey) {
+            Ok(p) => p,
+            Err(e) => {
+                self.prev = None;
+                return Err(e);
+            }
+        };
+        let prev = self.prev.replace((stamp, next));
         if let Some(r) = restart {
             return Ok(StageOutcome::Restart(r));
         }
         let (Some((_, prev)), Some((_, next))) = (prev, &self.prev) else {
             return Ok(StageOutcome::Restart(Restart::First));
         };
-        match self.dis.estimate(&prev, next) {
+        match self.dis.estimate_prepared(&prev, next) {
             Ok(f) => Ok(StageOutcome::Flow(f.to_image(image.header.clone())?)),
             Err(e) => {
                 self.prev = None;

@@ -174,8 +174,7 @@ impl Frontend {
         let stamp_ns = image.header.stamp.as_nanos();
         // The same gap that restarts the window restarts the flow (jumps back alike).
         let max_gap = self
-            .dt_ns()
-            .map(|dt| (dt as f64 * self.opts.span as f64 * self.opts.gap_reset_factor) as i64)
+            .reset_gap_ns()
             .unwrap_or(DEFAULT_JUMP_NS)
             .min(MAX_DT_NS);
         let stage = self.flow_stage.as_mut()?;
@@ -246,6 +245,13 @@ impl Frontend {
         }
         let pair = self.sync.push_flow(flow, diag)?;
         self.accept(pair, received, diag)
+    }
+
+    /// A stamp gap longer than this restarts the window: its span times `gap_reset_factor`,
+    /// nanoseconds; `None` until dt is known.
+    fn reset_gap_ns(&self) -> Option<i64> {
+        self.dt_ns()
+            .map(|dt| (dt as f64 * self.opts.span as f64 * self.opts.gap_reset_factor) as i64)
     }
 
     /// Current frame period estimate, nanoseconds.
@@ -358,9 +364,7 @@ impl Frontend {
 
     /// Places `stamp` on the timeline: `Some(reset)` to use the frame, `None` to drop it.
     fn timeline(&mut self, stamp: i64, diag: &mut Diagnostics) -> Option<bool> {
-        let span_ns = self
-            .dt_ns()
-            .map(|dt| (dt as f64 * self.opts.span as f64 * self.opts.gap_reset_factor) as i64);
+        let span_ns = self.reset_gap_ns();
         let Some(last) = self.last_stamp else {
             self.last_stamp = Some(stamp);
             return Some(true);
