@@ -825,7 +825,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                // RustDDS warns per large datagram and near saturation (FACTS.md).
+                // RustDDS warns per large datagram and near saturation: noise in the node's log.
                 "info,rustdds::network::udp_sender=error,rustdds::structure::sequence_number=error,ros2_client=warn"
                     .into()
             }),

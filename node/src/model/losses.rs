@@ -31,7 +31,8 @@ impl LossWeights {
         }
     }
 
-    /// monodepth2's 0.15 L1 + 0.85 SSIM and smoothness 1e-3 (trains far faster; FACTS.md).
+    /// monodepth2's 0.15 L1 + 0.85 SSIM and smoothness 1e-3: trained much faster than the
+    /// paper's weights in the project's early experiments (its smoothness flattens disparity).
     pub fn monodepth2() -> Self {
         LossWeights {
             l1: 0.15,

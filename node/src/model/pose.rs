@@ -8,7 +8,7 @@ use super::nets::{conv, normalise};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-/// Pose channel-attention block (DESIGN.md 3): three 3x3 convs give Q, K, V; a C x C channel
+/// Pose channel-attention block (README: Our reading of the paper): three 3x3 convs give Q, K, V; a C x C channel
 /// affinity softmax(Q K^T) reweights V; a pooled sigmoid of the result gives per-channel
 /// weights w; the output is w * X. Two departures keep it trainable: a cosine affinity and a
 /// channel-standardised sigmoid input (see `forward`).

@@ -1,4 +1,4 @@
-//! Self-supervised training, in the two stages of DESIGN.md: the after-the-fact Oracle, then
+//! Self-supervised training in two stages (README: Our reading of the paper): the Oracle, then
 //! DeFNet per horizon, warm-started from it (starting exactly as Copy-Last). Poses come from
 //! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
 
@@ -359,7 +359,8 @@ fn view_synthesis_loss(
         opt.automask,
     );
     let smooth = smoothness(&logit.sigmoid(), &target);
-    // Keeps the sigmoid out of saturation early on (FACTS.md), around a plausible depth: a
+    // Keeps the sigmoid out of saturation early on (without it the disparity sigmoid saturated
+    // to the near end in training from scratch), around a plausible depth: a
     // prior at logit 0 (0.2 m) pushed the automasked sky to the near end to balance the mean.
     let prior = opt
         .prior_depth
