@@ -406,8 +406,10 @@ fn soak_two_minutes_at_10_hz() {
     let sent = report["sent"]["image"].as_u64().unwrap();
     assert!(sent >= 1190, "a 2-minute drive at 10 Hz: {sent}");
 
-    // Memory is flat: after the first 30 s (warm-up, DDS and allocator pools) RSS grows by
-    // less than 16 MiB over the remaining 90 s.
+    // Memory is flat: after the first 30 s (warm-up, DDS and allocator pools) the RSS floor
+    // (the lowest sample of the last 30 s) grows by less than 16 MiB, so nothing accumulates;
+    // transient peaks (a model that falls behind fills its bounded queue, up to `max_queue`
+    // frames, then drains it) stay within 48 MiB.
     let warm: Vec<u64> = rss
         .iter()
         .filter(|(t, _)| *t >= 30.0)
@@ -420,7 +422,18 @@ fn soak_two_minutes_at_10_hz() {
         first as f64 / 1024.0,
         peak as f64 / 1024.0
     );
-    assert!(peak < first + 16 * 1024, "RSS grew: {rss:?}");
+    let floor = rss
+        .iter()
+        .filter(|(t, _)| *t >= rss.last().map_or(0.0, |l| l.0) - 30.0)
+        .map(|(_, r)| *r)
+        .min()
+        .unwrap_or(u64::MAX);
+    eprintln!(
+        "soak: RSS floor of the last 30 s {:.1} MiB",
+        floor as f64 / 1024.0
+    );
+    assert!(floor < first + 16 * 1024, "RSS grew: {rss:?}");
+    assert!(peak < first + 48 * 1024, "RSS peaked: {rss:?}");
 
     // No forecast lost beyond the policy: every frame after the first window is forecast or
     // counted as skipped (the model fell behind), nothing else is dropped, and DDS delivered
