@@ -25,7 +25,7 @@ defnet:
       camera_info: /camera/camera_info
     qos:
       input: sensor_data
-      output: sensor_data   # reliable: RViz2 matches too, but see README (RustDDS memory)
+      output: reliable      # RViz2, ros2 topic echo (reliable) and sensor-data readers all match
       depth: 5
     discovery:
       range: localhost      # only this host; set subnet to reach other machines

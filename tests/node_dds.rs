@@ -262,6 +262,11 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let depth_stamps = stamps("/defnet/depth/k5");
     assert!(!depth_stamps.is_empty());
     assert_eq!(stamps("/defnet/depth/k5/camera_info"), depth_stamps);
+    // The default output QoS is RELIABLE: a reliable reader (RViz2's default) matches and
+    // receives the same images and camera_infos as the best-effort one, none failed.
+    assert_eq!(stamps("/defnet/depth/k5@reliable"), depth_stamps);
+    assert_eq!(stamps("/defnet/depth/k5/camera_info@reliable"), depth_stamps);
+    assert_eq!(num("publish_failed"), 0, "{last}");
     let bag_info = defnet::replay::load_frames(&repo().join("bags/sample"))
         .unwrap()
         .0;
@@ -446,6 +451,7 @@ fn soak_two_minutes_at_10_hz() {
     assert_eq!(num("forecasts_out"), 2 * (sent - 9 - skipped), "{v}");
     for k in [
         "queue_overflow",
+        "publish_failed",
         "malformed_cdr",
         "unpaired",
         "gap_reset",
@@ -453,14 +459,15 @@ fn soak_two_minutes_at_10_hz() {
     ] {
         assert_eq!(num(k), 0, "{k}: {v}");
     }
-    let got = report["received"]["/defnet/forecast/k5"]
-        .as_array()
-        .unwrap()
-        .len() as u64;
     let published = num("forecasts_out") / 2;
-    assert!(
-        got * 100 >= published * 99,
-        "DDS delivered {got} of {published}"
-    );
-    eprintln!("soak: {skipped} frames skipped by the behind-policy, {got}/{published} k5 forecasts received");
+    // Best-effort readers of reliable writers (the forecast, which would have grown the
+    // writer's memory without its resource limits) and a reliable reader of the depth.
+    for topic in ["/defnet/forecast/k5", "/defnet/depth/k5@reliable"] {
+        let got = report["received"][topic].as_array().unwrap().len() as u64;
+        assert!(
+            got * 100 >= published * 99,
+            "{topic}: DDS delivered {got} of {published}"
+        );
+    }
+    eprintln!("soak: {skipped} frames skipped by the behind-policy, {published} k5 forecasts published");
 }

@@ -174,12 +174,18 @@ def serve(args):
     w_img = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=sensor)
     w_flow = DataWriter(dp, Topic(dp, "rt/camera/flow", Image), qos=sensor)
     w_info = DataWriter(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=sensor)
+    t_depth = Topic(dp, "rt/defnet/depth/k5", Image)
+    t_info = Topic(dp, "rt/defnet/depth/k5/camera_info", CameraInfo)
+    # The depth image and its camera_info twice: a BEST_EFFORT reader (sensor data) and a
+    # RELIABLE one (RViz2's and `ros2 topic echo`'s default); both must match the node.
+    # "@reliable" names the second in the report.
     readers = {
         "/defnet/forecast/k5": DataReader(dp, Topic(dp, "rt/defnet/forecast/k5", DepthForecast), qos=qos(False, 50)),
         "/defnet/forecast/k10": DataReader(dp, Topic(dp, "rt/defnet/forecast/k10", DepthForecast), qos=qos(False, 50)),
-        "/defnet/depth/k5": DataReader(dp, Topic(dp, "rt/defnet/depth/k5", Image), qos=qos(False, 50)),
-        "/defnet/depth/k5/camera_info": DataReader(
-            dp, Topic(dp, "rt/defnet/depth/k5/camera_info", CameraInfo), qos=qos(False, 50)),
+        "/defnet/depth/k5": DataReader(dp, t_depth, qos=qos(False, 50)),
+        "/defnet/depth/k5@reliable": DataReader(dp, t_depth, qos=qos(True, 50)),
+        "/defnet/depth/k5/camera_info": DataReader(dp, t_info, qos=qos(False, 50)),
+        "/defnet/depth/k5/camera_info@reliable": DataReader(dp, t_info, qos=qos(True, 50)),
         "/diagnostics": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=qos(True, 50)),
     }
     received = {k: [] for k in readers}
@@ -194,7 +200,7 @@ def serve(args):
                     received[name].append({"level": int(st.level), "message": st.message,
                                            "values": {kv.key: kv.value for kv in st.values}})
                     continue
-                if name.endswith("/camera_info"):
+                if name.split("@")[0].endswith("/camera_info"):
                     received[name].append({
                         "stamp_ns": s.header.stamp.sec * 10**9 + s.header.stamp.nanosec,
                         "frame_id": s.header.frame_id, "width": s.width, "height": s.height,

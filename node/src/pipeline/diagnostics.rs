@@ -55,10 +55,14 @@ pub enum Reason {
     FlowRestart,
     /// Built-in flow: the estimator failed on an image (it is dropped, the stream restarts).
     FlowFailed,
+    /// A DDS write that failed: with reliable outputs, a reliable reader `qos.depth` samples
+    /// behind fills the writer's send window, and the write fails at once rather than
+    /// stalling the model thread (the sample goes to no DDS reader; iceoryx2 still has it).
+    PublishFailed,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 21] = [
+    pub const ALL: [Reason; 22] = [
         Reason::MalformedCdr,
         Reason::WrongEncoding,
         Reason::BadSize,
@@ -80,6 +84,7 @@ impl Reason {
         Reason::RecordDropped,
         Reason::FlowRestart,
         Reason::FlowFailed,
+        Reason::PublishFailed,
     ];
 
     /// The diagnostics key.
@@ -106,6 +111,7 @@ impl Reason {
             Reason::RecordDropped => "record_dropped",
             Reason::FlowRestart => "flow_restart",
             Reason::FlowFailed => "flow_failed",
+            Reason::PublishFailed => "publish_failed",
         }
     }
 

@@ -128,10 +128,9 @@ impl TopicParams {
 pub struct QosParams {
     /// Subscriptions to image, flow and camera_info.
     pub input: QosParam,
-    /// Forecast publishers. `sensor_data` (the default) is not matched by RELIABLE
-    /// subscribers (RViz2's default); `reliable` serves both kinds, but RustDDS 0.15 then
-    /// keeps every sample that a matched best-effort reader never acknowledges, up to 8192
-    /// per writer (README, The node: Topics).
+    /// Forecast publishers. `reliable` (the default) serves RELIABLE subscribers (RViz2's
+    /// and `ros2 topic echo`'s default) and BEST_EFFORT ones alike, holding at most `depth`
+    /// samples per writer; `sensor_data` is not matched by RELIABLE subscribers.
     pub output: QosParam,
     /// History depth of every reader and writer.
     pub depth: usize,
@@ -141,7 +140,7 @@ impl Default for QosParams {
     fn default() -> Self {
         QosParams {
             input: QosParam::SensorData,
-            output: QosParam::SensorData,
+            output: QosParam::Reliable,
             depth: 5,
         }
     }

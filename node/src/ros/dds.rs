@@ -4,7 +4,10 @@
 use crate::pipeline::params::{DiscoveryRange, NodeParams, QosParam};
 use anyhow::{Context as _, Result};
 use defnet_msgs::RosMessage;
-use ros2_client::dds::rustdds::DomainParticipantBuilder;
+use ros2_client::dds::rustdds::policy::ResourceLimits;
+use ros2_client::dds::rustdds::{
+    DomainParticipantBuilder, QosPolicies, QosPolicyBuilder, Topic, TopicKind,
+};
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile};
 use std::net::{IpAddr, Ipv4Addr};
@@ -69,25 +72,72 @@ pub fn qos(kind: QosParam, depth: usize) -> QosProfile {
         .history(History::KeepLast { depth });
     match kind {
         QosParam::SensorData => base.reliability(Reliability::BestEffort),
-        QosParam::Reliable => {
-            base.reliability_reliable(WhenFull::Wait(std::time::Duration::from_millis(10)))
-        }
+        // A full send window (a reliable reader `depth` samples behind) fails the write at
+        // once instead of stalling the model thread; the node counts it.
+        QosParam::Reliable => base.reliability_reliable(WhenFull::Fail),
     }
 }
 
-/// A topic of message type `M` named `topic` (absolute, or relative to the node's namespace).
-pub fn topic<M: RosMessage>(
+/// A topic of message type `M` named `topic` (absolute, or relative to the node's namespace),
+/// for subscriptions.
+pub fn topic<M: RosMessage>(node: &Node, topic: &str, qos: &QosProfile) -> Result<Topic> {
+    let ty = M::TYPE;
+    node.create_topic(
+        &topic_name(node, topic)?,
+        MessageTypeName::new(ty.package, ty.name),
+        qos,
+    )
+    .map_err(|e| anyhow::anyhow!("creating topic {topic}: {e:?}"))
+}
+
+/// A topic for publishers: as [`topic`], plus DDS `ResourceLimits` of `max_samples` =
+/// the history depth, which the writers inherit (RustDDS merges the topic's QoS under the
+/// writer's, and ros2-client's `QosProfile` cannot name the limit). Without it a RELIABLE
+/// writer of RustDDS 0.15.1 keeps every sample that a matched BEST_EFFORT reader never
+/// acknowledges, up to 8192 per writer: the memory of reliable outputs grew without bound.
+/// With it, a reliable writer serves both kinds of reader and holds at most `depth` samples.
+pub fn output_topic<M: RosMessage>(
+    ctx: &Context,
     node: &Node,
     topic: &str,
     qos: &QosProfile,
-) -> Result<ros2_client::dds::rustdds::Topic> {
-    let name = if topic.starts_with('/') {
+) -> Result<Topic> {
+    let depth = match qos.history {
+        History::KeepLast { depth } => i32::try_from(depth).unwrap_or(i32::MAX).max(1),
+        History::KeepAll => i32::MAX,
+    };
+    let limits = QosPolicyBuilder::new()
+        .resource_limits(ResourceLimits {
+            max_samples: depth,
+            max_instances: 1,
+            max_samples_per_instance: depth,
+        })
+        .build();
+    let dds_qos = QosPolicies::from(qos).modify_by(&limits);
+    let ty = M::TYPE;
+    let dds_name = topic_name(node, topic)?.to_dds_name("rt", &node_name(node)?, "");
+    ctx.domain_participant()
+        .create_topic(
+            dds_name,
+            MessageTypeName::new(ty.package, ty.name).dds_msg_type(),
+            &dds_qos,
+            TopicKind::NoKey,
+        )
+        .map_err(|e| anyhow::anyhow!("creating topic {topic}: {e:?}"))
+}
+
+fn topic_name(node: &Node, topic: &str) -> Result<Name> {
+    if topic.starts_with('/') {
         Name::parse(topic)
     } else {
         Name::new(node.namespace(), topic)
     }
-    .map_err(|e| anyhow::anyhow!("topic name {topic}: {e:?}"))?;
-    let ty = M::TYPE;
-    node.create_topic(&name, MessageTypeName::new(ty.package, ty.name), qos)
-        .map_err(|e| anyhow::anyhow!("creating topic {topic}: {e:?}"))
+    .map_err(|e| anyhow::anyhow!("topic name {topic}: {e:?}"))
+}
+
+/// Only the node's namespace enters a DDS topic name.
+fn node_name(node: &Node) -> Result<NodeName> {
+    let fq = node.fully_qualified_name();
+    let base = fq.rsplit('/').next().unwrap_or_default();
+    NodeName::new(node.namespace(), base).map_err(|e| anyhow::anyhow!("node name {fq}: {e:?}"))
 }

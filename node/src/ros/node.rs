@@ -130,7 +130,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         Some(sub(&mut node, &p.topics.flow)?)
     };
     let flow_pub: Option<Arc<Publisher<Image>>> = if builtin && p.flow.publish {
-        let t = dds::topic::<Image>(&node, &p.topics.flow, &out_qos)?;
+        let t = dds::output_topic::<Image>(&ctx, &node, &p.topics.flow, &out_qos)?;
         Some(Arc::new(
             node.create_publisher(&t, Some(out_qos.clone()))
                 .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.flow))?,
@@ -145,22 +145,23 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
 
     let mut outputs = BTreeMap::new();
     for &k in &p.horizons {
-        let ti = dds::topic::<Image>(&node, &p.topics.depth(k), &out_qos)?;
-        let tf = dds::topic::<DepthForecast>(&node, &p.topics.forecast(k), &out_qos)?;
+        let ti = dds::output_topic::<Image>(&ctx, &node, &p.topics.depth(k), &out_qos)?;
+        let tf = dds::output_topic::<DepthForecast>(&ctx, &node, &p.topics.forecast(k), &out_qos)?;
         let pi: Publisher<Image> = node
             .create_publisher(&ti, Some(out_qos.clone()))
             .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.depth(k)))?;
         let pf: Publisher<DepthForecast> = node
             .create_publisher(&tf, Some(out_qos.clone()))
             .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.forecast(k)))?;
-        let tc = dds::topic::<CameraInfo>(&node, &p.topics.depth_camera_info(k), &out_qos)?;
+        let tc =
+            dds::output_topic::<CameraInfo>(&ctx, &node, &p.topics.depth_camera_info(k), &out_qos)?;
         let pc: Publisher<CameraInfo> = node
             .create_publisher(&tc, Some(out_qos.clone()))
             .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.depth_camera_info(k)))?;
         outputs.insert(k, (pi, pf, pc));
     }
     let diag_qos = dds::qos(QosParam::Reliable, 10);
-    let td = dds::topic::<DiagnosticArray>(&node, &p.topics.diagnostics, &diag_qos)?;
+    let td = dds::output_topic::<DiagnosticArray>(&ctx, &node, &p.topics.diagnostics, &diag_qos)?;
     let diag_pub: Publisher<DiagnosticArray> = node
         .create_publisher(&td, Some(diag_qos))
         .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.diagnostics))?;
@@ -204,7 +205,8 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                                 rec.send(&flow_topic, out_bag_qos.clone(), now_ns(), &flow);
                             }
                             if let Err(e) = publisher.publish(flow) {
-                                tracing::warn!("publishing {flow_topic}: {e:?}");
+                                lock(&shared.diag)
+                                    .count(Reason::PublishFailed, format!("{flow_topic}: {e:?}"));
                             }
                         }
                         if let Some(f) = frame {
@@ -436,14 +438,17 @@ fn model_thread(
                     );
                 }
                 // The camera_info first: a consumer pairing by stamp has it when the image comes.
+                let failed = |topic: String, e: String| {
+                    lock(&shared.diag).count(Reason::PublishFailed, format!("{topic}: {e}"));
+                };
                 if let Err(e) = pc.publish(info) {
-                    tracing::warn!("publishing {}: {e:?}", p.topics.depth_camera_info(f.k));
+                    failed(p.topics.depth_camera_info(f.k), format!("{e:?}"));
                 }
                 if let Err(e) = pi.publish(img) {
-                    tracing::warn!("publishing {}: {e:?}", p.topics.depth(f.k));
+                    failed(p.topics.depth(f.k), format!("{e:?}"));
                 }
                 if let Err(e) = pf.publish(fc) {
-                    tracing::warn!("publishing {}: {e:?}", p.topics.forecast(f.k));
+                    failed(p.topics.forecast(f.k), format!("{e:?}"));
                 }
             }
             if let Some(i) = &mut ipc {
