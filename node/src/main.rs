@@ -441,6 +441,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     print!("{}", defnet::model::eval::markdown(table));
     print!("{}", defnet::model::eval::scene_markdown(&ev.scenes));
     print!("{}", defnet::model::eval::planner_markdown(&ev.planner));
+    print!("{}", defnet::model::eval::breakdown_markdown(&ev.breakdown));
     if let Some(p) = defnet::model::eval::pose_check(&args.data, &oracle)? {
         println!(
             "\nLearned pose net against /tf on {} test frame pairs: translation direction cos {:.3}, \
@@ -553,6 +554,10 @@ struct TrainArgs {
     /// keeps it.
     #[arg(long)]
     no_flow_automask: bool,
+    /// With the automask, also keep pixels whose input flow shows more parallax than this
+    /// (pixels from the flow of infinity under the ego-motion); 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    flow_parallax_px: f64,
     /// Weight of the prior that pulls the mean disparity logit towards that of 10 m (keeps
     /// the sigmoid out of saturation early on; 0 turns it off).
     #[arg(long, default_value_t = defnet::model::train::DEFAULT_PRIOR_WEIGHT)]
@@ -619,6 +624,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_source = args.flow;
         o.flow_consistency = args.flow_consistency;
         o.flow_automask = !args.no_flow_automask;
+        o.flow_parallax_px = args.flow_parallax_px;
         o.prior_weight = args.prior_weight;
         if o.stage != Stage::Oracle {
             o.distill = args.distill;

@@ -322,6 +322,70 @@ pub struct Evaluation {
     pub planner: BTreeMap<(String, String), PlannerView>,
     /// Forecast images evaluated.
     pub images: usize,
+    /// Where the AbsRel comes from, per (horizon, method), metric scale (Oracle and DeFNet).
+    pub breakdown: BTreeMap<(String, String), ErrorBreakdown>,
+}
+
+/// Bounds of the true-depth bins of [`ErrorBreakdown`], metres.
+pub const BREAKDOWN_BINS: [f32; 5] = [0.0, 10.0, 20.0, 40.0, MAX_EVAL_DEPTH];
+
+/// Where a method's AbsRel comes from: per bin of true depth ([`BREAKDOWN_BINS`]) and for
+/// road against the rest (true point under 0.3 m above the ground at the default corridor's
+/// camera height), the pixels, their summed AbsRel and how much of it is under-estimation
+/// (nearer than true, what a planner brakes for). Shares are of all scored pixels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBreakdown {
+    /// Per depth bin, then road and not road: pixels, AbsRel sum, under-estimation's share of it.
+    pub pixels: [usize; 6],
+    pub abs_rel: [f64; 6],
+    pub under: [f64; 6],
+}
+
+impl ErrorBreakdown {
+    /// Adds one image (`gt`, `pred` at `size`, intrinsics `intr` of that size, metres).
+    pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
+        let c = defnet_msgs::planning::Corridor::default();
+        let w = size.0 as usize;
+        for (i, (&g, &p)) in gt.iter().zip(pred).enumerate() {
+            if !(g.is_finite() && g > MIN_EVAL_DEPTH && g < MAX_EVAL_DEPTH) || p.is_nan() {
+                continue;
+            }
+            let p = p.clamp(MIN_EVAL_DEPTH, MAX_EVAL_DEPTH);
+            let e = ((g - p).abs() / g) as f64;
+            let under = if p < g { e } else { 0.0 };
+            let bin = BREAKDOWN_BINS.windows(2).position(|b| g >= b[0] && g < b[1]).unwrap_or(3);
+            let ry = ((i / w) as f64 - intr[3]) / intr[1];
+            let road = c.camera_height_m - ry * f64::from(g) < c.min_height_m;
+            for j in [bin, if road { 4 } else { 5 }] {
+                self.pixels[j] += 1;
+                self.abs_rel[j] += e;
+                self.under[j] += under;
+            }
+        }
+    }
+}
+
+/// Markdown of the error breakdowns.
+pub fn breakdown_markdown(b: &BTreeMap<(String, String), ErrorBreakdown>) -> String {
+    let mut s = String::from(
+        "\n**Where the AbsRel comes from** (metric; per true-depth bin and road / not road: share of pixels, mean AbsRel, share of the total AbsRel, of it under-estimated)\n\n| horizon | method | 0-10 m | 10-20 m | 20-40 m | 40-80 m | road | not road |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for ((k, method), e) in b {
+        let n: usize = e.pixels[..4].iter().sum();
+        let total: f64 = e.abs_rel[..4].iter().sum();
+        s += &format!("| {k} | {method} |");
+        for j in 0..6 {
+            s += &format!(
+                " {:.2} / {:.3} / {:.2} / {:.2} |",
+                e.pixels[j] as f64 / n.max(1) as f64,
+                e.abs_rel[j] / e.pixels[j].max(1) as f64,
+                e.abs_rel[j] / total.max(1e-12),
+                e.under[j] / e.abs_rel[j].max(1e-12),
+            );
+        }
+        s += "\n";
+    }
+    s
 }
 
 /// How often the nearest obstacle in the corridor ahead (`planning::nearest_obstacle` with
@@ -491,6 +555,7 @@ pub fn evaluate(
     let (h, w) = (cfg.height, cfg.width);
     let mut per_scene: SceneTable = BTreeMap::new();
     let mut planner: BTreeMap<(String, String), PlannerView> = BTreeMap::new();
+    let mut breakdown: BTreeMap<(String, String), ErrorBreakdown> = BTreeMap::new();
     for bag in &bags {
         let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, super::train::dis_of(flow))?;
         let mut local: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
@@ -533,6 +598,10 @@ pub fn evaluate(
                 }
                 if let Some(intr) = source_intrinsics(&seq) {
                     planner
+                        .entry(("k0".into(), "oracle".into()))
+                        .or_default()
+                        .add(gt, &metric, seq.source_size, intr);
+                    breakdown
                         .entry(("k0".into(), "oracle".into()))
                         .or_default()
                         .add(gt, &metric, seq.source_size, intr);
@@ -637,6 +706,12 @@ pub fn evaluate(
                                 .entry((hk.clone(), method.clone()))
                                 .or_default()
                                 .add(gt, &metric, seq.source_size, intr);
+                            if method == "defnet" || method == "copy_last" {
+                                breakdown
+                                    .entry((hk.clone(), method.clone()))
+                                    .or_default()
+                                    .add(gt, &metric, seq.source_size, intr);
+                            }
                         }
                     }
                     images += 1;
@@ -666,6 +741,7 @@ pub fn evaluate(
         scenes: per_scene,
         planner,
         images,
+        breakdown,
     })
 }
 
@@ -839,6 +915,28 @@ pub fn markdown(table: &Table) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn breakdown_by_hand() {
+        // A 1x4 image on the optical axis row (cy = 0): nothing there is road (a point on
+        // the axis is 1.65 m above the ground). Then a 2x1 image whose second row, at
+        // v - cy = 1 with fy = 1, puts a 2 m point on the ground (1.65 - 2 < 0.3): road.
+        let intr = [1.0, 1.0, 0.0, 0.0];
+        let mut b = ErrorBreakdown::default();
+        let gt = [5.0f32, 15.0, 30.0, f32::INFINITY];
+        b.add(&gt, &[4.0, 18.0, 30.0, 1.0], (4, 1), intr);
+        assert_eq!(b.pixels, [1, 1, 1, 0, 0, 3]);
+        assert!((b.abs_rel[0] - 0.2).abs() < 1e-6 && (b.under[0] - 0.2).abs() < 1e-6);
+        assert!((b.abs_rel[1] - 0.2).abs() < 1e-6 && b.under[1] == 0.0);
+        assert!(b.abs_rel[2].abs() < 1e-9);
+        assert!((b.abs_rel[5] - 0.4).abs() < 1e-6);
+        b.add(&[50.0, 2.0], &[50.0, 1.0], (1, 2), intr);
+        assert_eq!(b.pixels, [2, 1, 1, 1, 1, 4]);
+        assert!((b.abs_rel[4] - 0.5).abs() < 1e-6 && (b.under[4] - 0.5).abs() < 1e-6);
+        let md = breakdown_markdown(&BTreeMap::from([(("k0".into(), "oracle".into()), b)]));
+        // 5 pixels, 0-10 m holds 2 of them and 0.7 of the 0.9 AbsRel summed.
+        assert!(md.contains("| k0 | oracle | 0.40 / 0.350 / 0.78 / 1.00 |"), "{md}");
+    }
 
     #[test]
     fn metrics_by_hand() {

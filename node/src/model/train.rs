@@ -135,6 +135,13 @@ pub struct TrainOptions {
     /// moving with the camera show the flow of infinity). Files from before it: off.
     #[serde(default)]
     pub flow_automask: bool,
+    /// With the automask: also keep pixels whose input flow differs from the flow of
+    /// infinity (rotation only, under the ego-motion) by more than this many pixels, i.e.
+    /// that show parallax. Textureless walls and road lose the photometric automask (the
+    /// unwarped source explains them as well) although their flow fixes their depth; a car
+    /// at the ego's speed shows no parallax and stays masked. 0: off (files from before it).
+    #[serde(default)]
+    pub flow_parallax_px: f64,
     /// Forecast stage: weight of the paper's Eq. 2 as a dense loss, the L1 distance per
     /// pyramid level between the forecast features and the frozen Oracle encoder's features
     /// of the observed frame t+k (self-supervised like the distillation).
@@ -214,6 +221,7 @@ impl TrainOptions {
             pose_flow: true,
             flow_consistency: DEFAULT_FLOW_CONSISTENCY,
             flow_automask: true,
+            flow_parallax_px: 0.0,
             feature_loss: if stage_is_forecast {
                 DEFAULT_FEATURE_LOSS
             } else {
@@ -375,18 +383,26 @@ fn view_synthesis_loss(
         // The flow of frame target+1 lives on the target's grid and points into target+1,
         // the second source.
         if batch.iter().all(|(_, t, src)| src[1] == t + 1) {
-            let observed = noisy_flow(
-                &stack(
-                    &batch
-                        .iter()
-                        .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
-                        .collect::<Vec<_>>(),
-                    device,
-                ),
-                opt.flow_noise,
+            let clean = stack(
+                &batch
+                    .iter()
+                    .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
+                    .collect::<Vec<_>>(),
+                device,
             );
+            let observed = noisy_flow(&clean, opt.flow_noise);
             let rigid = rigid_flow(&depth, &poses[1], &k);
-            let e = (rigid - observed)
+            // On the flow as given (the noise is augmentation, not evidence of parallax).
+            let parallax = (opt.flow_parallax_px > 0.0).then(|| {
+                let infinity = rigid_flow(&(depth.ones_like() * 1e6), &poses[1], &k).detach();
+                (&clean - infinity)
+                    .square()
+                    .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+                    .sqrt()
+                    .gt(opt.flow_parallax_px)
+                    .to_kind(Kind::Float)
+            });
+            let e = (rigid - &observed)
                 .square()
                 .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
                 .clamp_min(1e-8)
@@ -395,7 +411,10 @@ fn view_synthesis_loss(
             // Only where the photometric automask keeps the pixel: a car driving at the ego's
             // speed shows the flow of infinity, and the unwarped source explains it best.
             let robust = if opt.flow_automask {
-                let m = mask.detach();
+                let m = match &parallax {
+                    Some(p) => mask.detach().maximum(p),
+                    None => mask.detach(),
+                };
                 (robust * &m).sum(Kind::Float) / (m.sum(Kind::Float) + 1.0)
             } else {
                 robust.mean(Kind::Float)
