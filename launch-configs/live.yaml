@@ -19,6 +19,10 @@ defnet:
       publish: false        # true: also publish the computed flow on topics.flow
       preset: medium        # DIS preset: ultrafast, fast or medium (README: error and time)
       working_width: 512    # wider images are shrunk to this before DIS
+    points:
+      enabled: true         # sensor_msgs/PointCloud2 on /defnet/points/k<k>, for costmaps
+      stride: 4             # every 4th row and column: 1242x375 gives at most 29k points
+      max_depth: 80.0       # metres; the sky (+inf) is never a point
     topics:
       image: /camera/image_raw
       flow: /camera/flow

@@ -59,6 +59,9 @@ fn decode_dyn(ros_name: &str, bytes: &[u8]) -> (Value, Vec<u8>) {
         "diagnostic_msgs/msg/DiagnosticStatus" => go::<m::diagnostic_msgs::DiagnosticStatus>(bytes),
         "diagnostic_msgs/msg/DiagnosticArray" => go::<m::diagnostic_msgs::DiagnosticArray>(bytes),
         "defnet_msgs/msg/DepthForecast" => go::<m::defnet_msgs::DepthForecast>(bytes),
+        "sensor_msgs/msg/PointField" => go::<m::sensor_msgs::PointField>(bytes),
+        "sensor_msgs/msg/PointCloud2" => go::<m::sensor_msgs::PointCloud2>(bytes),
+        "rosgraph_msgs/msg/Clock" => go::<m::rosgraph_msgs::Clock>(bytes),
         other => panic!("no Rust type for {other}"),
     }
 }
@@ -100,7 +103,10 @@ fn corpus(seed: u8, per_type: usize) -> Vec<Sample> {
         arb::key_value(),
         arb::diagnostic_status(),
         arb::diagnostic_array(),
-        arb::depth_forecast()
+        arb::depth_forecast(),
+        arb::point_field(),
+        arb::point_cloud2(),
+        arb::clock()
     );
     for (i, (w, h)) in [(160u32, 120u32), (97, 31)].into_iter().enumerate() {
         use defnet_msgs::{image::Encoding, sensor_msgs::Image, std_msgs::Header};

@@ -44,6 +44,9 @@ round_trip_tests! {
     diagnostic_status: arb::diagnostic_status();
     diagnostic_array: arb::diagnostic_array();
     depth_forecast: arb::depth_forecast();
+    point_field: arb::point_field();
+    point_cloud2: arb::point_cloud2();
+    clock: arb::clock();
 }
 
 proptest! {

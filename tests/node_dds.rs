@@ -6,6 +6,7 @@ mod common;
 
 use common::{cyclone_uri, python, repo, NetNs};
 use defnet::replay::compare::{compare, Tolerance};
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -16,10 +17,34 @@ static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 const NODE_LOG: &str = "info,rustdds=error,ros2_client=warn,iceoryx2=error";
 
+/// Kills the process on a failing test's unwind, so that a node or probe left over cannot hold
+/// iceoryx2 services and DDS ports for the tests after it. (On success the test has already
+/// reaped it, and the pid is left alone.)
+struct KillOnPanic(u32);
+
+impl Drop for KillOnPanic {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let _ = Command::new("kill")
+                .args(["-KILL", &self.0.to_string()])
+                .status();
+        }
+    }
+}
+
 fn start_node(ns: &NetNs, args: &[&str], log: &std::path::Path) -> Child {
+    start_node_with(ns, &repo().join("launch-configs/ci.yaml"), args, log)
+}
+
+fn start_node_with(
+    ns: &NetNs,
+    params: &std::path::Path,
+    args: &[&str],
+    log: &std::path::Path,
+) -> Child {
     ns.command(env!("CARGO_BIN_EXE_defnet"))
         .current_dir(repo())
-        .args(["node", "--params", "launch-configs/ci.yaml"])
+        .args(["node", "--params", params.to_str().unwrap()])
         .args(args)
         .env("RUST_LOG", NODE_LOG)
         .stdout(Stdio::null())
@@ -104,12 +129,19 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("recorded.mcap");
     let log = dir.path().join("node.log");
-    let mut node = start_node(&ns, &["--record", rec.to_str().unwrap()], &log);
+    // ci.yaml with point clouds on.
+    let params = dir.path().join("points.yaml");
+    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
+    std::fs::write(&params, format!("{ci}\n    points.enabled: true\n")).unwrap();
+    let mut node = start_node_with(&ns, &params, &["--record", rec.to_str().unwrap()], &log);
+    let _kill_node = KillOnPanic(node.id());
 
     // A consumer that will be killed mid-stream, and one on DDS.
     let (mut probe_a, lines_a) = start_probe(&ns, &[]);
+    let _kill_a = KillOnPanic(probe_a.id());
     let (mut probe_dds, lines_dds) =
         start_probe_on(&ns, "dds", &["--count", "3", "--timeout", "60"]);
+    let _kill_dds = KillOnPanic(probe_dds.id());
     // The Cyclone peer: 3 malformed images first, then the bundled drive at 5 Hz.
     let peer_out = {
         let mut c = peer(
@@ -123,6 +155,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
                 "4",
                 "--bad-cdr",
                 "3",
+                "--check-points",
             ],
         );
         std::thread::spawn(move || c.output().expect("run cyclone peer"))
@@ -138,6 +171,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let _ = probe_a.wait();
     // A new consumer after the SIGKILL: iceoryx2 must clean up and deliver again.
     let (mut probe_b, lines_b) = start_probe(&ns, &["--count", "5", "--timeout", "30"]);
+    let _kill_b = KillOnPanic(probe_b.id());
     let b: Vec<serde_json::Value> = (0..5)
         .map(|_| {
             lines_b
@@ -265,8 +299,33 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     // The default output QoS is RELIABLE: a reliable reader (RViz2's default) matches and
     // receives the same images and camera_infos as the best-effort one, none failed.
     assert_eq!(stamps("/defnet/depth/k5@reliable"), depth_stamps);
-    assert_eq!(stamps("/defnet/depth/k5/camera_info@reliable"), depth_stamps);
+    assert_eq!(
+        stamps("/defnet/depth/k5/camera_info@reliable"),
+        depth_stamps
+    );
     assert_eq!(num("publish_failed"), 0, "{last}");
+    // Point clouds, reliable and best effort, one per depth image: every point lies on the
+    // depth image of its stamp (u = fx x / z + cx at a pixel whose depth is z), and every
+    // valid pixel (finite, within 80 m) is a point.
+    for topic in ["/defnet/points/k5", "/defnet/points/k5@reliable"] {
+        assert_eq!(stamps(topic), depth_stamps, "{topic}");
+        let clouds = r[topic].as_array().unwrap();
+        let checked: Vec<&serde_json::Value> = clouds
+            .iter()
+            .filter(|c| c["on_depth_image"].is_u64())
+            .collect();
+        assert!(
+            checked.len() * 10 >= clouds.len() * 9,
+            "{topic}: {clouds:?}"
+        );
+        for c in checked {
+            assert!(c["points"].as_u64() > Some(100), "{c}");
+            assert_eq!(c["on_depth_image"], c["points"], "{c}");
+            assert_eq!(c["valid_pixels"], c["points"], "{c}");
+            assert_eq!(c["is_dense"], true);
+            assert_eq!(c["frame_id"], "camera_optical_frame");
+        }
+    }
     let bag_info = defnet::replay::load_frames(&repo().join("bags/sample"))
         .unwrap()
         .0;
@@ -307,12 +366,23 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     }
     assert!(b[0]["sequence"].as_u64() > a[4]["sequence"].as_u64());
 
-    // SIGINT finalised the recording, and the live forecasts equal the golden replay's: all
-    // of them when nothing was skipped, else each one against the golden of its stamp.
+    // SIGINT finalised the recording, and the live forecasts equal the golden replay's.
+    assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
+    let info = defnet::bag::BagInfo::read(&rec).unwrap().to_string();
+    assert!(
+        info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
+        "{info}"
+    );
+}
+
+/// The forecasts recorded in `rec` equal the golden replay's: all of them when all 70 frames
+/// came in and none was skipped, else each one against the golden of its stamp (`published`
+/// per horizon).
+fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), published: i64) {
     let golden = repo().join("bags/golden/sample_forecasts.mcap");
     if (frames, skipped) == (70, 0) {
         let c = compare(
-            &rec,
+            rec,
             &golden,
             &["/defnet/depth", "/defnet/forecast"],
             Tolerance::default(),
@@ -331,8 +401,8 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
                 })
                 .collect::<std::collections::BTreeMap<i64, Vec<f32>>>()
         };
-        let (got, want) = (depth(&rec), depth(&golden));
-        assert_eq!(got.len() as i64, num("forecasts_out") / 2);
+        let (got, want) = (depth(rec), depth(&golden));
+        assert_eq!(got.len() as i64, published);
         for (stamp, v) in &got {
             let w = want
                 .get(stamp)
@@ -348,10 +418,166 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
             );
         }
     }
-    let info = defnet::bag::BagInfo::read(&rec).unwrap().to_string();
+}
+
+/// The last `/diagnostics` values recorded in `bag`.
+fn last_diagnostics(bag: &std::path::Path) -> BTreeMap<String, String> {
+    let last: defnet_msgs::diagnostic_msgs::DiagnosticArray = defnet::bag::BagReader::open(bag)
+        .unwrap()
+        .messages(defnet::bag::MessageFilter::all().topics(["/diagnostics"]))
+        .last()
+        .expect("diagnostics recorded")
+        .unwrap()
+        .decode()
+        .unwrap();
+    last.status[0]
+        .values
+        .iter()
+        .map(|kv| (kv.key.clone(), kv.value.clone()))
+        .collect()
+}
+
+#[test]
+fn defnet_play_into_the_node_gives_the_replay_forecasts() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("play");
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("recorded.mcap");
+    let log = dir.path().join("node.log");
+    // On the sim time that `defnet play --clock` publishes.
+    let params = dir.path().join("sim.yaml");
+    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
+    std::fs::write(&params, format!("{ci}\n    use_sim_time: true\n")).unwrap();
+    let mut node = start_node_with(&ns, &params, &["--record", rec.to_str().unwrap()], &log);
+    let _kill_node = KillOnPanic(node.id());
+    // Half the recorded rate (5 Hz, as the Cyclone test) so that this machine keeps up.
+    let out = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .current_dir(repo())
+        .args(["play", "bags/sample", "--params", "launch-configs/ci.yaml"])
+        .args(["--rate", "0.5", "--wait", "30", "--clock"])
+        .env("RUST_LOG", NODE_LOG)
+        .output()
+        .expect("run defnet play");
     assert!(
-        info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
-        "{info}"
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for t in ["/camera/image_raw", "/camera/flow", "/camera/camera_info"] {
+        assert_eq!(summary["published"][t], 70, "{summary}");
+    }
+    // 14 s of bag time at 40 Hz of wall time and half speed: about 280 clock messages.
+    assert!(summary["clock_messages"].as_u64() > Some(200), "{summary}");
+    std::thread::sleep(Duration::from_secs(3));
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    let d = last_diagnostics(&rec);
+    let num = |k: &str| -> i64 { d[k].parse().unwrap() };
+    let (frames, skipped) = (num("frames_in"), num("skipped_behind"));
+    assert!(frames >= 60, "{d:?}\n{node_log}");
+    assert_eq!(num("forecasts_out"), 2 * (frames - 9 - skipped), "{d:?}");
+    assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
+    // The node's diagnostics followed play's /clock: stamped within the bag's time.
+    let bag = defnet::bag::BagInfo::read(repo().join("bags/sample")).unwrap();
+    let diag_stamps: Vec<i64> = defnet::bag::BagReader::open(&rec)
+        .unwrap()
+        .messages(defnet::bag::MessageFilter::all().topics(["/diagnostics"]))
+        .map(|m| {
+            let a: defnet_msgs::diagnostic_msgs::DiagnosticArray = m.unwrap().decode().unwrap();
+            a.header.stamp.as_nanos()
+        })
+        .collect();
+    assert!(diag_stamps.len() >= 4, "{diag_stamps:?}");
+    for s in diag_stamps {
+        assert!(
+            (bag.start_ns as i64..=bag.end_ns as i64 + 1_000_000_000).contains(&s),
+            "diagnostics at {s}, the bag runs {}..{}",
+            bag.start_ns,
+            bag.end_ns
+        );
+    }
+}
+
+#[test]
+fn use_sim_time_follows_clock_from_a_cyclone_peer() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("simtime");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("node.log");
+    let params = dir.path().join("sim.yaml");
+    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
+    std::fs::write(&params, format!("{ci}\n    use_sim_time: true\n")).unwrap();
+    let mut node = start_node_with(&ns, &params, &[], &log);
+    let _kill_node = KillOnPanic(node.id());
+    // The drive at half its recorded rate, with the bag's time on /clock
+    // (rosgraph_msgs/Clock), as `ros2 bag play --clock --rate 0.5` would.
+    let out = peer(
+        &ns,
+        &["--rate", "5", "--wait", "30", "--linger", "3", "--clock"],
+    )
+    .output()
+    .expect("run cyclone peer");
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let images: Vec<i64> = report["image_stamps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_i64().unwrap())
+        .collect();
+    let (first, last) = (images[0], *images.last().unwrap());
+    let diags = report["received"]["/diagnostics"].as_array().unwrap();
+    // Every report is stamped in the bag's time (the clock ran from 10 s before the first
+    // frame), none in wall time nor at 0.
+    let stamps: Vec<i64> = diags
+        .iter()
+        .map(|d| d["stamp_ns"].as_i64().unwrap())
+        .collect();
+    assert!(stamps.len() >= 5, "{stamps:?}");
+    for s in &stamps {
+        assert!(
+            (first - 10_000_000_000..=last + 1_000_000_000).contains(s),
+            "diagnostics at {s}, the bag runs {first}..{last}"
+        );
+    }
+    // Reports come once per second of sim time: the 7 s drive at half speed (14 s of wall
+    // time) gives about 7 of them, not 14, and the input rate is the bag's 10 Hz per sim
+    // second although frames came at 5 Hz of wall time.
+    let during: Vec<&serde_json::Value> = diags
+        .iter()
+        .filter(|d| {
+            let s = d["stamp_ns"].as_i64().unwrap();
+            s > first + 1_500_000_000 && s <= last
+        })
+        .collect();
+    assert!((4..=8).contains(&during.len()), "{during:?}");
+    let mut rates: Vec<f64> = during
+        .iter()
+        .map(|d| {
+            d["values"]["input_rate_hz"]
+                .as_str()
+                .unwrap()
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    let median = rates[rates.len() / 2];
+    assert!(
+        (7.0..=13.0).contains(&median),
+        "input rates per sim second {rates:?}"
     );
 }
 
@@ -372,6 +598,7 @@ fn soak_two_minutes_at_10_hz() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
     let mut node = start_node(&ns, &[], &log);
+    let _kill_node = KillOnPanic(node.id());
     let pid = node.id();
     let peer_out = {
         let mut c = peer(
@@ -469,5 +696,7 @@ fn soak_two_minutes_at_10_hz() {
             "{topic}: DDS delivered {got} of {published}"
         );
     }
-    eprintln!("soak: {skipped} frames skipped by the behind-policy, {published} k5 forecasts published");
+    eprintln!(
+        "soak: {skipped} frames skipped by the behind-policy, {published} k5 forecasts published"
+    );
 }

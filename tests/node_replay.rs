@@ -10,7 +10,7 @@ use defnet::pipeline::params::{NodeParams, OutputResolution, ScaleParam};
 use defnet::replay::compare::{compare, Tolerance};
 use defnet::replay::{replay, ReplayOptions};
 use defnet_msgs::image::Encoding;
-use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::RosMessage;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -246,6 +246,8 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mut p = ci_params();
     p.output_resolution = OutputResolution::Camera;
+    p.points.enabled = true;
+    p.points.stride = 2;
     let out = dir.path().join("out.mcap");
     let s = replay(
         &bag,
@@ -310,6 +312,40 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
         assert_eq!(i.k, camera.k);
         assert_eq!(i.header.frame_id, camera.header.frame_id);
     }
+    // Each depth image has its point cloud (stride 2): every point projects onto a pixel of
+    // the even grid whose depth is its z, and every such pixel within 80 m is a point.
+    let depths: Vec<Image> = BagReader::open(&out)
+        .unwrap()
+        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+        .map(|m| m.unwrap().decode().unwrap())
+        .collect();
+    let clouds: Vec<PointCloud2> = BagReader::open(&out)
+        .unwrap()
+        .messages(MessageFilter::all().topics(["/defnet/points/k5"]))
+        .map(|m| m.unwrap().decode().unwrap())
+        .collect();
+    assert_eq!(clouds.len(), depths.len());
+    let (fx, fy, cx, cy) = camera.intrinsics();
+    for (c, d) in clouds.iter().zip(&depths) {
+        assert_eq!(c.header, d.header);
+        let v = d.to_f32(Encoding::F32C1).unwrap();
+        let pts = defnet_msgs::points::xyz(c).unwrap();
+        let valid = (0..96)
+            .step_by(2)
+            .flat_map(|y| (0..200).step_by(2).map(move |x| y * 200 + x))
+            .filter(|&i| v[i].is_finite() && v[i] <= 80.0)
+            .count();
+        assert!(valid > 100);
+        assert_eq!(pts.len(), valid);
+        for [x, y, z] in pts {
+            let (u, w) = (fx * x as f64 / z as f64 + cx, fy * y as f64 / z as f64 + cy);
+            let (ui, wi) = (u.round() as usize, w.round() as usize);
+            assert!((u - ui as f64).abs() < 1e-3 && (w - wi as f64).abs() < 1e-3);
+            assert!(ui % 2 == 0 && wi % 2 == 0);
+            assert_eq!(v[wi * 200 + ui], z);
+        }
+    }
+    p.points.enabled = false;
     p.output_resolution = OutputResolution::Model;
     let out_model = dir.path().join("out_model.mcap");
     let opts = ReplayOptions {
@@ -338,9 +374,11 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
 fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
+    let mut p = ci_params();
+    p.points.enabled = true;
     replay(
         &repo().join("bags/sample"),
-        &ci_params(),
+        &p,
         &ReplayOptions {
             out: out.clone(),
             rate: None,
@@ -353,6 +391,7 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
         ("/defnet/forecast/k5", 61),
         ("/defnet/depth/k10", 61),
         ("/defnet/depth/k10/camera_info", 61),
+        ("/defnet/points/k10", 61),
         ("/camera/image_raw", 70),
     ] {
         assert_eq!(r["rosbags"][topic], n, "{r}");
@@ -369,6 +408,10 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     assert_eq!(
         r["types"]["/defnet/depth/k5/camera_info"],
         "sensor_msgs/msg/CameraInfo"
+    );
+    assert_eq!(
+        r["types"]["/defnet/points/k5"],
+        "sensor_msgs/msg/PointCloud2"
     );
 }
 
@@ -423,6 +466,14 @@ fn params_files_are_validated() {
             "defnet:\n  ros__parameters:\n    flow: {source: dis}\n",
             "unknown variant `dis`",
         ),
+        (
+            "defnet:\n  ros__parameters:\n    points.stride: 0\n",
+            "points.stride",
+        ),
+        (
+            "defnet:\n  ros__parameters:\n    points: {max_depth: .nan}\n",
+            "points.max_depth",
+        ),
     ] {
         let e = format!("{:#}", NodeParams::from_yaml(text).unwrap_err());
         assert!(e.contains(needle), "{text:?}: {e}");
@@ -461,6 +512,17 @@ fn params_files_are_validated() {
         Some(defnet::flow::Preset::Fast)
     );
     assert!(live.flow.builtin().is_some());
+    // RELIABLE outputs by default (every subscriber matches) and point clouds in the live
+    // config; point clouds are opt-in otherwise.
+    assert_eq!(
+        NodeParams::default().qos.output,
+        defnet::pipeline::params::QosParam::Reliable
+    );
+    assert_eq!(
+        live.qos.output,
+        defnet::pipeline::params::QosParam::Reliable
+    );
+    assert!(live.points.enabled && !NodeParams::default().points.enabled);
 }
 
 #[test]

@@ -650,7 +650,10 @@ mod fuzz {
             arb::key_value(),
             arb::diagnostic_status(),
             arb::diagnostic_array(),
-            arb::depth_forecast()
+            arb::depth_forecast(),
+            arb::point_field(),
+            arb::point_cloud2(),
+            arb::clock()
         );
         seeds
     }

@@ -9,7 +9,7 @@ use crate::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
 use crate::geometry_msgs::{
     Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3,
 };
-use crate::sensor_msgs::{CameraInfo, Image, RegionOfInterest};
+use crate::sensor_msgs::{CameraInfo, Image, PointCloud2, PointField, RegionOfInterest};
 use crate::std_msgs::Header;
 use crate::tf2_msgs::TFMessage;
 use proptest::collection::vec;
@@ -222,4 +222,54 @@ pub fn depth_forecast() -> impl Strategy<Value = DepthForecast> {
                 }
             },
         )
+}
+
+pub fn point_field() -> impl Strategy<Value = PointField> {
+    (text(), any::<u32>(), any::<u8>(), any::<u32>()).prop_map(|(name, offset, datatype, count)| {
+        PointField {
+            name,
+            offset,
+            datatype,
+            count,
+        }
+    })
+}
+
+pub fn point_cloud2() -> impl Strategy<Value = PointCloud2> {
+    (
+        header(),
+        (any::<u32>(), any::<u32>()),
+        vec(point_field(), 0..4),
+        any::<bool>(),
+        (any::<u32>(), any::<u32>()),
+        vec(any::<u8>(), 0..64),
+        any::<bool>(),
+    )
+        .prop_map(
+            |(
+                header,
+                (height, width),
+                fields,
+                is_bigendian,
+                (point_step, row_step),
+                data,
+                is_dense,
+            )| {
+                PointCloud2 {
+                    header,
+                    height,
+                    width,
+                    fields,
+                    is_bigendian,
+                    point_step,
+                    row_step,
+                    data,
+                    is_dense,
+                }
+            },
+        )
+}
+
+pub fn clock() -> impl Strategy<Value = crate::rosgraph_msgs::Clock> {
+    time().prop_map(|clock| crate::rosgraph_msgs::Clock { clock })
 }

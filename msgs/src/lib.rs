@@ -15,12 +15,14 @@ pub mod image;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod planning;
+pub mod points;
 pub mod schema;
 
 pub mod builtin_interfaces;
 pub mod defnet_msgs;
 pub mod diagnostic_msgs;
 pub mod geometry_msgs;
+pub mod rosgraph_msgs;
 pub mod sensor_msgs;
 pub mod std_msgs;
 pub mod tf2_msgs;
@@ -31,12 +33,14 @@ pub use schema::{MessageType, RosMessage};
 
 /// Every message type this crate defines, for tests and tools that iterate over all of them.
 pub fn all_types() -> &'static [&'static MessageType] {
-    static ALL: [&MessageType; 17] = [
+    static ALL: [&MessageType; 20] = [
         &builtin_interfaces::TIME,
         &std_msgs::HEADER,
         &sensor_msgs::IMAGE,
         &sensor_msgs::CAMERA_INFO,
         &sensor_msgs::REGION_OF_INTEREST,
+        &sensor_msgs::POINT_FIELD,
+        &sensor_msgs::POINT_CLOUD2,
         &geometry_msgs::VECTOR3,
         &geometry_msgs::POINT,
         &geometry_msgs::QUATERNION,
@@ -49,6 +53,7 @@ pub fn all_types() -> &'static [&'static MessageType] {
         &diagnostic_msgs::DIAGNOSTIC_STATUS,
         &diagnostic_msgs::DIAGNOSTIC_ARRAY,
         &defnet_msgs::DEPTH_FORECAST,
+        &rosgraph_msgs::CLOCK,
     ];
     &ALL
 }

@@ -1,4 +1,4 @@
-//! `sensor_msgs`: images and camera calibration.
+//! `sensor_msgs`: images, camera calibration and point clouds.
 
 use crate::schema::ros_message;
 use crate::std_msgs::{Header, HEADER};
@@ -143,3 +143,54 @@ pub fn check_intrinsics(k: [f64; 4]) -> Result<(), CalibrationError> {
         Err(CalibrationError::Intrinsics(k))
     }
 }
+
+/// One field of a [`PointCloud2`]'s points: its name, byte offset in a point, type (the
+/// `FLOAT32` style constants) and element count.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PointField {
+    pub name: String,
+    pub offset: u32,
+    pub datatype: u8,
+    pub count: u32,
+}
+ros_message!(
+    PointField,
+    POINT_FIELD,
+    "sensor_msgs",
+    "PointField",
+    "uint8 INT8    = 1\nuint8 UINT8   = 2\nuint8 INT16   = 3\nuint8 UINT16  = 4\nuint8 INT32   = 5\n\
+     uint8 UINT32  = 6\nuint8 FLOAT32 = 7\nuint8 FLOAT64 = 8\n\nstring name\nuint32 offset\n\
+     uint8  datatype\nuint32 count\n",
+    []
+);
+
+impl PointField {
+    /// `datatype` of a 32-bit float.
+    pub const FLOAT32: u8 = 7;
+}
+
+/// A point cloud: `height` rows of `width` points (height 1: unordered), each `point_step`
+/// bytes laid out by `fields`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PointCloud2 {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub fields: Vec<PointField>,
+    pub is_bigendian: bool,
+    pub point_step: u32,
+    pub row_step: u32,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+    /// True when no point holds a NaN or Inf.
+    pub is_dense: bool,
+}
+ros_message!(
+    PointCloud2,
+    POINT_CLOUD2,
+    "sensor_msgs",
+    "PointCloud2",
+    "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\nbool    is_bigendian\n\
+     uint32  point_step\nuint32  row_step\nuint8[] data\nbool is_dense\n",
+    [HEADER, POINT_FIELD]
+);

@@ -48,6 +48,8 @@ enum Command {
     /// Replay a bag through the node's pipeline (no DDS) into an output bag; optionally
     /// compare its forecasts with a golden bag and exit non-zero on regression.
     Replay(ReplayArgs),
+    /// Publish a bag's topics over DDS at their recorded rate, like `ros2 bag play`.
+    Play(PlayArgs),
     /// Compute optical flow from a bag's images (OpenCV DIS): writes a copy of BAG whose flow
     /// topic holds it, every other topic as it was.
     Flow(FlowArgs),
@@ -309,6 +311,52 @@ fn flow(a: FlowArgs) -> Result<()> {
         "{} images: {} flow fields written to {} ({} without a predecessor, {} unreadable); {} messages copied, {} flow messages replaced",
         s.images, s.flows, a.out.display(), s.restarts, s.unreadable, s.copied, s.replaced
     );
+    Ok(())
+}
+
+#[derive(Args)]
+struct PlayArgs {
+    /// Bag (folder or .mcap).
+    bag: PathBuf,
+    /// ROS 2 params file: discovery range, domain and the input QoS the node subscribes with.
+    #[arg(long, default_value = "launch-configs/live.yaml")]
+    params: PathBuf,
+    /// Multiple of the recorded rate.
+    #[arg(long, default_value_t = 1.0)]
+    rate: f64,
+    /// Also publish /clock (rosgraph_msgs/Clock) with the bag's time, at this many Hz
+    /// (`--clock` alone: 40, as rosbag2).
+    #[arg(long, num_args = 0..=1, default_missing_value = "40")]
+    clock: Option<f64>,
+    /// Start again from the beginning when the bag ends.
+    #[arg(long = "loop")]
+    repeat: bool,
+    /// Seconds to wait for a subscriber on every topic before the first message.
+    #[arg(long, default_value_t = 10.0)]
+    wait: f64,
+    /// Only these topics (repeatable; default: every topic of a supported type).
+    #[arg(long = "topic")]
+    topics: Vec<String>,
+}
+
+fn play(args: PlayArgs) -> Result<()> {
+    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    anyhow::ensure!(
+        args.wait.is_finite() && args.wait >= 0.0,
+        "--wait must be >= 0 seconds"
+    );
+    let summary = defnet::ros::play::play(
+        &params,
+        &defnet::ros::play::PlayOptions {
+            bag: args.bag,
+            rate: args.rate,
+            clock_hz: args.clock,
+            repeat: args.repeat,
+            wait: std::time::Duration::from_secs_f64(args.wait),
+            topics: args.topics,
+        },
+    )?;
+    println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }
 
@@ -859,6 +907,7 @@ fn main() -> Result<()> {
         Command::Node(args) => node(args)?,
         Command::Probe(args) => probe(args)?,
         Command::Flow(args) => flow(args)?,
+        Command::Play(args) => play(args)?,
         Command::Replay(args) => {
             if !replay(args)? {
                 std::process::exit(1);

@@ -20,8 +20,15 @@ pub const TF: &str = "/tf";
 pub const DEPTH_PREFIX: &str = "/defnet/depth";
 /// `defnet_msgs/DepthForecast` on `<FORECAST_PREFIX>/k<k>`.
 pub const FORECAST_PREFIX: &str = "/defnet/forecast";
+/// Forecast point clouds (`sensor_msgs/PointCloud2`, float32 x, y, z in the camera's optical
+/// frame) on `<POINTS_PREFIX>/k<k>`, with `points.enabled`.
+pub const POINTS_PREFIX: &str = "/defnet/points";
 /// `diagnostic_msgs/DiagnosticArray`.
 pub const DIAGNOSTICS: &str = "/diagnostics";
+
+/// Simulated time (`rosgraph_msgs/Clock`): `defnet play --clock` publishes it, the node
+/// follows it with `use_sim_time`.
+pub const CLOCK: &str = "/clock";
 
 /// Fixed world frame of generated drives.
 pub const WORLD_FRAME: &str = "world";

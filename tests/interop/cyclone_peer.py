@@ -103,6 +103,32 @@ class DepthForecast(IdlStruct, typename="defnet_msgs::msg::dds_::DepthForecast_"
 
 
 @dataclass
+class PointField(IdlStruct, typename="sensor_msgs::msg::dds_::PointField_"):
+    name: str
+    offset: uint32
+    datatype: uint8
+    count: uint32
+
+
+@dataclass
+class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
+    header: Header
+    height: uint32
+    width: uint32
+    fields: sequence[PointField]
+    is_bigendian: bool
+    point_step: uint32
+    row_step: uint32
+    data: sequence[uint8]
+    is_dense: bool
+
+
+@dataclass
+class Clock(IdlStruct, typename="rosgraph_msgs::msg::dds_::Clock_"):
+    clock: Time
+
+
+@dataclass
 class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
     key: str
     value: str
@@ -174,6 +200,8 @@ def serve(args):
     w_img = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=sensor)
     w_flow = DataWriter(dp, Topic(dp, "rt/camera/flow", Image), qos=sensor)
     w_info = DataWriter(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=sensor)
+    # As `ros2 bag play --clock`: the bag's time on /clock (rclcpp's ClockQoS, best effort).
+    w_clock = DataWriter(dp, Topic(dp, "rt/clock", Clock), qos=qos(False, 1)) if args.clock else None
     t_depth = Topic(dp, "rt/defnet/depth/k5", Image)
     t_info = Topic(dp, "rt/defnet/depth/k5/camera_info", CameraInfo)
     # The depth image and its camera_info twice: a BEST_EFFORT reader (sensor data) and a
@@ -188,7 +216,38 @@ def serve(args):
         "/defnet/depth/k5/camera_info@reliable": DataReader(dp, t_info, qos=qos(True, 50)),
         "/diagnostics": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=qos(True, 50)),
     }
+    if args.check_points:
+        t_points = Topic(dp, "rt/defnet/points/k5", PointCloud2)
+        readers["/defnet/points/k5"] = DataReader(dp, t_points, qos=qos(False, 50))
+        readers["/defnet/points/k5@reliable"] = DataReader(dp, t_points, qos=qos(True, 50))
     received = {k: [] for k in readers}
+    # Depth images and intrinsics by stamp, for checking the point clouds against them.
+    depth_by_stamp, k_by_stamp = {}, {}
+
+    def check_cloud(s):
+        """Each point must project onto a pixel of the depth image of its stamp whose depth
+        is its z: u = fx x / z + cx, v = fy y / z + cy."""
+        stamp = s.header.stamp.sec * 10**9 + s.header.stamp.nanosec
+        fields = [(f.name, f.offset, f.datatype, f.count) for f in s.fields]
+        pts = memoryview(bytes(s.data)).cast("f")
+        n = s.width * s.height
+        entry = {"stamp_ns": stamp, "points": n, "fields": fields, "point_step": s.point_step,
+                 "is_dense": bool(s.is_dense), "frame_id": s.header.frame_id}
+        depth, k = depth_by_stamp.get(stamp), k_by_stamp.get(stamp)
+        if depth is not None and k is not None and s.point_step == 12:
+            d, w, h = depth
+            fx, cx, fy, cy = k[0], k[2], k[4], k[5]
+            on = 0
+            for i in range(n):
+                x, y, z = pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]
+                u, v = fx * x / z + cx, fy * y / z + cy
+                ui, vi = round(u), round(v)
+                if abs(u - ui) < 1e-3 and abs(v - vi) < 1e-3 and 0 <= ui < w and 0 <= vi < h \
+                        and abs(d[vi * w + ui] - z) <= 1e-5 * z:
+                    on += 1
+            entry["on_depth_image"] = on
+            entry["valid_pixels"] = sum(1 for z in d if math.isfinite(z) and 0 < z <= 80.0)
+        return entry
 
     def poll():
         for name, r in readers.items():
@@ -198,9 +257,15 @@ def serve(args):
                 if name == "/diagnostics":
                     st = s.status[0]
                     received[name].append({"level": int(st.level), "message": st.message,
+                                           "stamp_ns": s.header.stamp.sec * 10**9 + s.header.stamp.nanosec,
                                            "values": {kv.key: kv.value for kv in st.values}})
                     continue
+                if name.startswith("/defnet/points"):
+                    received[name].append(check_cloud(s))
+                    continue
                 if name.split("@")[0].endswith("/camera_info"):
+                    if name == "/defnet/depth/k5/camera_info":
+                        k_by_stamp[s.header.stamp.sec * 10**9 + s.header.stamp.nanosec] = list(s.k)
                     received[name].append({
                         "stamp_ns": s.header.stamp.sec * 10**9 + s.header.stamp.nanosec,
                         "frame_id": s.header.frame_id, "width": s.width, "height": s.height,
@@ -210,6 +275,9 @@ def serve(args):
                 depths = [x for x in memoryview(bytes(img.data)).cast("f")]
                 # +inf (REP 118: beyond range) is valid depth but not JSON: counted apart.
                 finite = [d for d in depths if math.isfinite(d)]
+                if name == "/defnet/depth/k5" and args.check_points:
+                    depth_by_stamp[img.header.stamp.sec * 10**9 + img.header.stamp.nanosec] = (
+                        depths, img.width, img.height)
                 entry = {
                     "stamp_ns": img.header.stamp.sec * 10**9 + img.header.stamp.nanosec,
                     "frame_id": img.header.frame_id, "width": img.width, "height": img.height,
@@ -240,7 +308,19 @@ def serve(args):
     # Each side reports only its own view of a match: the node's diagnostics reaching us
     # proves that its writers know our readers too.
     diagnostics = received["/diagnostics"]
-    matched["data_back"] = wait_matched(lambda: (poll(), len(diagnostics) > 0)[1])
+    msgs = read_bag(args.bag)
+
+    t_wait = time.time()
+
+    def tick_clock():
+        # Before the drive the clock runs from 10 s before its first frame (a node on sim
+        # time reports nothing before its first /clock, nor before a period of it passed).
+        if w_clock is not None:
+            first = next(m for t, _, m in msgs if t == "/camera/image_raw").header.stamp
+            ns = first.sec * 10**9 + first.nanosec - 10**10 + int((time.time() - t_wait) * 1e9)
+            w_clock.write(Clock(clock=Time(sec=ns // 10**9, nanosec=ns % 10**9)))
+
+    matched["data_back"] = wait_matched(lambda: (tick_clock(), poll(), len(diagnostics) > 0)[2])
     if args.bad_cdr:
         w_bad = DataWriter(dp, Topic(dp, "rt/camera/image_raw", NotAnImage), qos=sensor)
         matched["bad_cdr"] = wait_matched(lambda: len(w_bad.get_matched_subscriptions()) > 0)
@@ -260,7 +340,6 @@ def serve(args):
             while counted() < args.bad_cdr and time.time() - t1 < 3.0:
                 time.sleep(0.1)
         matched["bad_cdr_counted"] = counted()
-    msgs = read_bag(args.bag)
     # Like a camera driver that was already running: one camera_info before the drive, so
     # that the first frame does not race its own camera_info (separate DDS topics keep no
     # order; under load the image and flow of frame 0 could arrive first and be dropped).
@@ -287,6 +366,9 @@ def serve(args):
                     time.sleep(next_t - now)
                 next_t += frame_period
                 stamps.append(int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec) + shift)
+                if w_clock is not None:
+                    ns = stamps[-1]
+                    w_clock.write(Clock(clock=Time(sec=ns // 10**9, nanosec=ns % 10**9)))
             d = to_dds(topic, m, shift)
             {"/camera/image_raw": w_img, "/camera/flow": w_flow, "/camera/camera_info": w_info}[topic].write(d)
             sent[topic.rsplit("/", 1)[1].replace("image_raw", "image")] += 1
@@ -313,6 +395,11 @@ def main():
     s.add_argument("--linger", type=float, default=5.0)
     s.add_argument("--bad-cdr", type=int, default=0)
     s.add_argument("--duration", type=float, default=None)
+    s.add_argument("--clock", action="store_true",
+                   help="publish /clock (rosgraph_msgs/Clock) at the bag time of each image")
+    s.add_argument("--check-points", action="store_true",
+                   help="read /defnet/points/k5 (best effort and reliable) and check each "
+                        "cloud against the depth image and camera_info of its stamp")
     args = ap.parse_args()
     serve(args)
 

@@ -353,7 +353,10 @@ impl ErrorBreakdown {
             let p = p.clamp(MIN_EVAL_DEPTH, MAX_EVAL_DEPTH);
             let e = ((g - p).abs() / g) as f64;
             let under = if p < g { e } else { 0.0 };
-            let bin = BREAKDOWN_BINS.windows(2).position(|b| g >= b[0] && g < b[1]).unwrap_or(3);
+            let bin = BREAKDOWN_BINS
+                .windows(2)
+                .position(|b| g >= b[0] && g < b[1])
+                .unwrap_or(3);
             let ry = ((i / w) as f64 - intr[3]) / intr[1];
             let road = c.camera_height_m - ry * f64::from(g) < c.min_height_m;
             for j in [bin, if road { 4 } else { 5 }] {
@@ -935,7 +938,10 @@ mod tests {
         assert!((b.abs_rel[4] - 0.5).abs() < 1e-6 && (b.under[4] - 0.5).abs() < 1e-6);
         let md = breakdown_markdown(&BTreeMap::from([(("k0".into(), "oracle".into()), b)]));
         // 5 pixels, 0-10 m holds 2 of them and 0.7 of the 0.9 AbsRel summed.
-        assert!(md.contains("| k0 | oracle | 0.40 / 0.350 / 0.78 / 1.00 |"), "{md}");
+        assert!(
+            md.contains("| k0 | oracle | 0.40 / 0.350 / 0.78 / 1.00 |"),
+            "{md}"
+        );
     }
 
     #[test]

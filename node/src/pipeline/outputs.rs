@@ -97,6 +97,26 @@ impl ForecastOutput {
         CameraInfo::pinhole(header, self.width, self.height, fx, fy, cx, cy)
     }
 
+    /// `sensor_msgs/PointCloud2` of the depth image: the same stamp and frame id, float32
+    /// x, y, z in the optical frame (REP 103), one point per valid pixel of `opts`' grid.
+    pub fn points_msg(
+        &self,
+        opts: &defnet_msgs::points::PointsOptions,
+    ) -> Result<defnet_msgs::sensor_msgs::PointCloud2, defnet_msgs::points::PointsError> {
+        let header = Header {
+            stamp: Time::from_nanos(self.target_stamp_ns()),
+            frame_id: self.frame_id.clone(),
+        };
+        defnet_msgs::points::depth_to_points(
+            header,
+            &self.depth_values(),
+            self.width as usize,
+            self.height as usize,
+            self.intrinsics,
+            opts,
+        )
+    }
+
     /// `defnet_msgs/DepthForecast` wrapping [`ForecastOutput::image_msg`].
     pub fn forecast_msg(&self) -> DepthForecast {
         self.forecast_msg_with(self.image_msg())

@@ -89,6 +89,8 @@ pub struct TopicParams {
     pub depth_prefix: String,
     /// `defnet_msgs/DepthForecast` on `<forecast_prefix>/k<k>`.
     pub forecast_prefix: String,
+    /// Forecast point clouds are published on `<points_prefix>/k<k>` (`points.enabled`).
+    pub points_prefix: String,
     /// `diagnostic_msgs/DiagnosticArray`.
     pub diagnostics: String,
 }
@@ -101,6 +103,7 @@ impl Default for TopicParams {
             camera_info: topics::CAMERA_INFO.into(),
             depth_prefix: topics::DEPTH_PREFIX.into(),
             forecast_prefix: topics::FORECAST_PREFIX.into(),
+            points_prefix: topics::POINTS_PREFIX.into(),
             diagnostics: topics::DIAGNOSTICS.into(),
         }
     }
@@ -115,6 +118,10 @@ impl TopicParams {
     /// image_transport pairs them.
     pub fn depth_camera_info(&self, k: usize) -> String {
         format!("{}/camera_info", self.depth(k))
+    }
+    /// Point cloud topic of horizon `k`.
+    pub fn points(&self, k: usize) -> String {
+        format!("{}/k{k}", self.points_prefix)
     }
     /// DepthForecast topic of horizon `k`.
     pub fn forecast(&self, k: usize) -> String {
@@ -265,6 +272,40 @@ impl FlowParams {
     }
 }
 
+/// Point clouds of the forecasts (`sensor_msgs/PointCloud2` per horizon), as costmap layers
+/// and planners consume them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PointsParams {
+    /// Publish them (and record and replay them). Off by default: a camera-size cloud is
+    /// about 3 times the bytes of its depth image.
+    pub enabled: bool,
+    /// Every `stride`-th pixel in each direction becomes a point (1: all), >= 1.
+    pub stride: usize,
+    /// Pixels deeper than this are left out, metres (+inf, the sky, always), > 0.
+    pub max_depth: f32,
+}
+
+impl Default for PointsParams {
+    fn default() -> Self {
+        PointsParams {
+            enabled: false,
+            stride: 1,
+            max_depth: 80.0,
+        }
+    }
+}
+
+impl PointsParams {
+    /// The conversion's options.
+    pub fn options(&self) -> defnet_msgs::points::PointsOptions {
+        defnet_msgs::points::PointsOptions {
+            stride: self.stride,
+            max_depth: self.max_depth,
+        }
+    }
+}
+
 /// `--record`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -295,6 +336,10 @@ pub struct NodeParams {
     /// Folder with `oracle.safetensors` and `defnet_k<k>.safetensors` (relative to the working
     /// directory).
     pub weights: PathBuf,
+    /// Follow `/clock` (`rosgraph_msgs/Clock`, e.g. `ros2 bag play --clock`) instead of the
+    /// wall clock: diagnostics are stamped, and their period and rates measured, in that
+    /// time. Latencies stay wall-clock (they measure compute), as do a recording's log times.
+    pub use_sim_time: bool,
     /// auto, cpu or cuda.
     pub device: DeviceParam,
     /// f32, bf16, or f16 (CUDA only).
@@ -329,6 +374,7 @@ pub struct NodeParams {
     /// `/diagnostics` reports ERROR at once.
     pub on_model_failure: ModelFailurePolicy,
     pub flow: FlowParams,
+    pub points: PointsParams,
     pub topics: TopicParams,
     pub qos: QosParams,
     pub discovery: DiscoveryParams,
@@ -343,6 +389,7 @@ impl Default for NodeParams {
             node_name: "defnet".into(),
             namespace: "/".into(),
             weights: PathBuf::from("models"),
+            use_sim_time: false,
             device: DeviceParam::Auto,
             precision: Precision::F32,
             cpu_threads: 1,
@@ -359,6 +406,7 @@ impl Default for NodeParams {
             diagnostics_period_s: 1.0,
             on_model_failure: ModelFailurePolicy::Restart,
             flow: FlowParams::default(),
+            points: PointsParams::default(),
             topics: TopicParams::default(),
             qos: QosParams::default(),
             discovery: DiscoveryParams::default(),
@@ -414,6 +462,12 @@ impl NodeParams {
         let bad = |what: &str| Err(anyhow::anyhow!("invalid parameter {what}"));
         if self.horizons.is_empty() || self.horizons.contains(&0) {
             return bad("horizons: need at least one horizon, each >= 1 frame");
+        }
+        if self.points.stride == 0 {
+            return bad("points.stride: need >= 1");
+        }
+        if self.points.max_depth.is_nan() || self.points.max_depth <= 0.0 {
+            return bad("points.max_depth: need > 0 metres");
         }
         if self.node_name.is_empty()
             || !self

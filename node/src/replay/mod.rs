@@ -17,7 +17,7 @@ use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::diagnostic_msgs::DiagnosticArray;
 use defnet_msgs::image::Encoding;
-use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::RosMessage;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -104,6 +104,8 @@ impl ReplaySummary {
 /// Output topics in a bag.
 struct OutputTopics {
     depth: BTreeMap<usize, TopicId>,
+    /// With `points.enabled`.
+    points: BTreeMap<usize, TopicId>,
     camera_info: BTreeMap<usize, TopicId>,
     forecast: BTreeMap<usize, TopicId>,
     diagnostics: TopicId,
@@ -114,12 +116,19 @@ fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
     let mut depth = BTreeMap::new();
     let mut camera_info = BTreeMap::new();
     let mut forecast = BTreeMap::new();
+    let mut points = BTreeMap::new();
     for &k in &p.horizons {
         camera_info.insert(
             k,
             w.add_topic(&p.topics.depth_camera_info(k), CameraInfo::TYPE, qos())?,
         );
         depth.insert(k, w.add_topic(&p.topics.depth(k), Image::TYPE, qos())?);
+        if p.points.enabled {
+            points.insert(
+                k,
+                w.add_topic(&p.topics.points(k), PointCloud2::TYPE, qos())?,
+            );
+        }
         forecast.insert(
             k,
             w.add_topic(&p.topics.forecast(k), DepthForecast::TYPE, qos())?,
@@ -132,6 +141,7 @@ fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
     )?;
     Ok(OutputTopics {
         depth,
+        points,
         camera_info,
         forecast,
         diagnostics,
@@ -319,6 +329,9 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
             let img = f.image_msg();
             writer.write(outputs.camera_info[&f.k], log, &f.camera_info_msg())?;
             writer.write(outputs.depth[&f.k], log, &img)?;
+            if let Some(&id) = outputs.points.get(&f.k) {
+                writer.write(id, log, &f.points_msg(&params.points.options())?)?;
+            }
             writer.write(outputs.forecast[&f.k], log, &f.forecast_msg_with(img))?;
             accuracy.forecast(f);
             *forecasts.entry(f.k).or_default() += 1;

@@ -2,6 +2,7 @@
 //! the model runs on its own thread, which never waits on I/O and, when it falls behind,
 //! encodes every queued frame but forecasts only the newest window.
 
+use super::clock::NodeClock;
 use super::dds;
 use super::ipc::IpcOutputs;
 use super::recorder::{RecordSender, Recorder};
@@ -12,12 +13,14 @@ use crate::pipeline::params::{NodeParams, QosParam};
 use crate::pipeline::queue::FrameQueue;
 use crate::pipeline::supervisor::Supervisor;
 use crate::pipeline::{frontend_for, load_backend};
+use crate::topics;
 use anyhow::{Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::diagnostic_msgs::DiagnosticArray;
 use defnet_msgs::ipc::ServiceConfig;
-use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::rosgraph_msgs::Clock;
+use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::RosMessage;
 use futures::StreamExt;
 use ros2_client::{Publisher, Subscription};
@@ -49,6 +52,8 @@ struct Shared {
     /// exit`); `fatal_now` wakes the main task.
     fatal: Mutex<Option<String>>,
     fatal_now: tokio::sync::Notify,
+    /// When the last periodic diagnostics went out, on the node's clock (ns; None: never).
+    last_report_ns: Mutex<Option<i64>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -96,6 +101,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         diag_now: tokio::sync::Notify::new(),
         fatal: Mutex::new(None),
         fatal_now: tokio::sync::Notify::new(),
+        last_report_ns: Mutex::new(None),
     });
     let supervisor = {
         let p = p.clone();
@@ -158,12 +164,34 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         let pc: Publisher<CameraInfo> = node
             .create_publisher(&tc, Some(out_qos.clone()))
             .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.depth_camera_info(k)))?;
-        outputs.insert(k, (pi, pf, pc));
+        let pp: Option<Publisher<PointCloud2>> = if p.points.enabled {
+            let tp = dds::output_topic::<PointCloud2>(&ctx, &node, &p.topics.points(k), &out_qos)?;
+            Some(
+                node.create_publisher(&tp, Some(out_qos.clone()))
+                    .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.points(k)))?,
+            )
+        } else {
+            None
+        };
+        outputs.insert(k, (pi, pf, pc, pp));
     }
+    // With use_sim_time, /clock drives the diagnostics (rclcpp's ClockQoS: best effort, last 1).
+    let clock = NodeClock::new(p.use_sim_time);
+    let clock_sub: Option<Subscription<Clock>> = if p.use_sim_time {
+        let cq = dds::qos(QosParam::SensorData, 1);
+        let tclk = dds::topic::<Clock>(&node, topics::CLOCK, &cq)?;
+        Some(
+            node.create_subscription(&tclk, Some(cq))
+                .map_err(|e| anyhow::anyhow!("subscribing {}: {e:?}", topics::CLOCK))?,
+        )
+    } else {
+        None
+    };
     let diag_qos = dds::qos(QosParam::Reliable, 10);
     let td = dds::output_topic::<DiagnosticArray>(&ctx, &node, &p.topics.diagnostics, &diag_qos)?;
-    let diag_pub: Publisher<DiagnosticArray> = node
+    let diag_pub: Arc<Publisher<DiagnosticArray>> = node
         .create_publisher(&td, Some(diag_qos))
+        .map(Arc::new)
         .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.diagnostics))?;
 
     let model = {
@@ -175,6 +203,22 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
 
     let in_bag_qos = p.qos.input.bag_profile(p.qos.depth);
     let mut tasks = Vec::new();
+    if let Some(clock_sub) = clock_sub {
+        let (clock, shared) = (clock.clone(), shared.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut stream = std::pin::pin!(clock_sub.async_stream());
+            while let Some(r) = stream.next().await {
+                match r {
+                    Ok((m, _)) => clock.set(m.clock.as_nanos()),
+                    Err(e) => lock(&shared.diag).count(
+                        Reason::MalformedCdr,
+                        format!("message on {} dropped: {e:?}", topics::CLOCK),
+                    ),
+                }
+            }
+        }));
+    }
+
     let subs = std::iter::once((image_sub, p.topics.image.clone(), false))
         .chain(flow_sub.map(|s| (s, p.topics.flow.clone(), true)));
     for (sub, topic, is_flow) in subs {
@@ -257,16 +301,55 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     }
     {
         let (shared, rec, p) = (shared.clone(), rec.clone(), p.clone());
+        let (clock, diag_pub) = (clock.clone(), diag_pub.clone());
         tasks.push(tokio::spawn(async move {
             let period = Duration::from_secs_f64(p.diagnostics_period_s);
-            let mut tick = tokio::time::interval(period);
+            // Sim time: look at the clock often and report when a period of it has passed
+            // (a bag played at half speed reports every two wall seconds, a paused one never).
+            let mut tick = tokio::time::interval(if clock.is_sim() {
+                period.min(Duration::from_millis(50))
+            } else {
+                period
+            });
             tick.tick().await;
+            let mut last_report: Option<i64> = None;
             loop {
-                tokio::select! {
-                    _ = tick.tick() => {}
-                    _ = shared.diag_now.notified() => {}
+                let urgent = tokio::select! {
+                    _ = tick.tick() => false,
+                    _ = shared.diag_now.notified() => true,
+                };
+                let now = clock.now_ns();
+                let mut period_s = p.diagnostics_period_s;
+                if !clock.is_sim() && !urgent {
+                    last_report = Some(now);
                 }
-                let stamp = Time::from_nanos(i64::try_from(now_ns()).unwrap_or(i64::MAX));
+                if clock.is_sim() {
+                    if !clock.started() && !urgent {
+                        continue;
+                    }
+                    let since = last_report.map(|l| now.saturating_sub(l));
+                    match since {
+                        // A jump back (a bag loop) starts the periods again.
+                        Some(d) if d < 0 => {
+                            last_report = Some(now);
+                            continue;
+                        }
+                        Some(d) if d as f64 * 1e-9 >= p.diagnostics_period_s => {
+                            period_s = d as f64 * 1e-9;
+                        }
+                        _ if urgent => {}
+                        None => {
+                            last_report = Some(now);
+                            continue;
+                        }
+                        Some(_) => continue,
+                    }
+                    if !urgent {
+                        last_report = Some(now);
+                    }
+                }
+                *lock(&shared.last_report_ns) = last_report;
+                let stamp = Time::from_nanos(now);
                 let report = {
                     let mut diag = lock(&shared.diag);
                     if let Some(rec) = &rec {
@@ -276,7 +359,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                             "recorder over its byte budget (record.max_queue_bytes): messages not recorded",
                         );
                     }
-                    diag.report(stamp, p.diagnostics_period_s, &p.node_name)
+                    diag.report(stamp, period_s, &p.node_name)
                 };
                 if let Some(rec) = &rec {
                     rec.send(
@@ -313,11 +396,32 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     for t in tasks {
         let _ = t.await;
     }
-    drop(rec);
     let model = tokio::task::spawn_blocking(move || model.join()).await?;
     if model.is_err() {
         tracing::error!("model thread panicked");
     }
+    // A last report with the final counters, so that a recording (and a subscriber) sees
+    // how the run ended even when sim time stopped with its bag.
+    {
+        let now = clock.now_ns();
+        let since = lock(&shared.last_report_ns).map(|l| now.saturating_sub(l));
+        let period_s = since
+            .filter(|d| *d > 0)
+            .map_or(p.diagnostics_period_s, |d| (d as f64 * 1e-9).max(1e-3));
+        let report = lock(&shared.diag).report(Time::from_nanos(now), period_s, &p.node_name);
+        if let Some(rec) = &rec {
+            rec.send(
+                &p.topics.diagnostics,
+                BagQos::reliable(10),
+                now_ns(),
+                &report,
+            );
+        }
+        if let Err(e) = diag_pub.publish(report) {
+            tracing::warn!("publishing diagnostics: {e:?}");
+        }
+    }
+    drop(rec);
     if let Some(r) = recorder {
         r.finish()?;
     }
@@ -356,13 +460,15 @@ async fn wait_for_stop(duration: Option<Duration>, fatal: &tokio::sync::Notify) 
     Ok(())
 }
 
-/// Per horizon: depth image, DepthForecast and the depth image's CameraInfo.
+/// Per horizon: depth image, DepthForecast, the depth image's CameraInfo and (with
+/// `points.enabled`) its point cloud.
 type OutputPublishers = BTreeMap<
     usize,
     (
         Publisher<Image>,
         Publisher<DepthForecast>,
         Publisher<CameraInfo>,
+        Option<Publisher<PointCloud2>>,
     ),
 >;
 
@@ -422,10 +528,20 @@ fn model_thread(
             }
         }
         for f in &done.outputs {
-            if let Some((pi, pf, pc)) = outputs.get(&f.k) {
+            if let Some((pi, pf, pc, pp)) = outputs.get(&f.k) {
                 let img = f.image_msg();
                 let fc = f.forecast_msg_with(img.clone());
                 let info = f.camera_info_msg();
+                // The forecast's own size and intrinsics: an error here is a bug, not input.
+                let points = pp
+                    .as_ref()
+                    .and_then(|_| match f.points_msg(&p.points.options()) {
+                        Ok(c) => Some(c),
+                        Err(e) => {
+                            tracing::error!("point cloud of k={}: {e}", f.k);
+                            None
+                        }
+                    });
                 if let Some(rec) = &rec {
                     let t = now_ns();
                     rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
@@ -436,6 +552,9 @@ fn model_thread(
                         t,
                         &info,
                     );
+                    if let Some(c) = &points {
+                        rec.send(&p.topics.points(f.k), out_bag_qos.clone(), t, c);
+                    }
                 }
                 // The camera_info first: a consumer pairing by stamp has it when the image comes.
                 let failed = |topic: String, e: String| {
@@ -449,6 +568,11 @@ fn model_thread(
                 }
                 if let Err(e) = pf.publish(fc) {
                     failed(p.topics.forecast(f.k), format!("{e:?}"));
+                }
+                if let (Some(pp), Some(c)) = (pp, points) {
+                    if let Err(e) = pp.publish(c) {
+                        failed(p.topics.points(f.k), format!("{e:?}"));
+                    }
                 }
             }
             if let Some(i) = &mut ipc {
