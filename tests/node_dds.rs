@@ -581,6 +581,138 @@ fn use_sim_time_follows_clock_from_a_cyclone_peer() {
     );
 }
 
+#[test]
+fn a_dev_shm_too_small_for_iceoryx2_is_a_clear_error_and_dds_goes_on() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("shm");
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("recorded.mcap");
+    let log = dir.path().join("node.log");
+    // A private mount namespace with a 64 KiB /dev/shm (Docker's default is 64 MiB, which
+    // camera-size outputs exceed the same way). tmpfs hands out pages lazily: without the
+    // node's check the first write past the space killed it with SIGBUS.
+    let script = "mount -t tmpfs -o size=64k tmpfs /dev/shm && exec \"$0\" \"$@\"";
+    let mut node = ns
+        .command("unshare")
+        .current_dir(repo())
+        .args(["-m", "sh", "-c", script, env!("CARGO_BIN_EXE_defnet")])
+        .args(["node", "--params", "launch-configs/ci.yaml"])
+        .args(["--record", rec.to_str().unwrap()])
+        .env("RUST_LOG", NODE_LOG)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .expect("start defnet node");
+    let _kill_node = KillOnPanic(node.id());
+    let out = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .current_dir(repo())
+        .args(["play", "bags/sample", "--params", "launch-configs/ci.yaml"])
+        .args(["--rate", "0.5", "--wait", "30"])
+        .env("RUST_LOG", NODE_LOG)
+        .output()
+        .expect("run defnet play");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    // One error per horizon, naming /dev/shm and what to do; nothing more about it.
+    let errors: Vec<&str> = node_log
+        .lines()
+        .filter(|l| l.contains("/dev/shm"))
+        .collect();
+    assert_eq!(errors.len(), 2, "{node_log}");
+    for e in &errors {
+        assert!(
+            e.contains("ERROR") && e.contains("--shm-size") && e.contains("over DDS only"),
+            "{e}"
+        );
+    }
+    // DDS and the recording carried every forecast.
+    let d = last_diagnostics(&rec);
+    let num = |k: &str| -> i64 { d[k].parse().unwrap() };
+    let (frames, skipped) = (num("frames_in"), num("skipped_behind"));
+    assert!(frames >= 60, "{d:?}");
+    assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
+}
+
+#[test]
+fn camera_size_images_cross_dds_both_ways() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("camsize");
+    let dir = tempfile::tempdir().unwrap();
+    // KITTI's size: 1.4 MB per image and 3.7 MB per flow in, 1.9 MB per depth image and per
+    // DepthForecast out, all fragmented by DDS.
+    let bag = dir.path().join("kitti");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "synth", "--width", "1242", "--height", "375", "--frames", "20",
+        ])
+        .args(["--seed", "5", "--out", bag.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let params = dir.path().join("camera.yaml");
+    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
+    assert!(ci.contains("output_resolution: model"));
+    std::fs::write(
+        &params,
+        ci.replace("output_resolution: model", "output_resolution: camera"),
+    )
+    .unwrap();
+    let log = dir.path().join("node.log");
+    let mut node = start_node_with(&ns, &params, &[], &log);
+    let _kill_node = KillOnPanic(node.id());
+    // A subscriber of multi-megabyte best-effort samples needs a receive buffer that holds
+    // a burst of them: with Cyclone's default, 8 of 31 DepthForecasts were lost at 5 Hz
+    // (README); with 8 MB none.
+    let uri = cyclone_uri().replace(
+        "</General>",
+        "</General><Internal><SocketReceiveBufferSize min=\"8MB\"/></Internal>",
+    );
+    let out = peer(&ns, &["--rate", "5", "--wait", "30", "--linger", "4"])
+        .args(["--bag", bag.to_str().unwrap()])
+        .env("CYCLONEDDS_URI", uri)
+        .output()
+        .expect("run cyclone peer");
+    signal(&node, "-INT");
+    let status = wait_exit(&mut node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &report["received"];
+    let v = &r["/diagnostics"].as_array().unwrap().last().unwrap()["values"];
+    let num = |k: &str| -> u64 { v[k].as_str().unwrap().parse().unwrap() };
+    // Every frame reached the node, and every output reached the peer at camera size.
+    assert_eq!(num("frames_in"), 20, "{v}");
+    let published = num("forecasts_out") / 2;
+    assert_eq!(published, 20 - 9 - num("skipped_behind"), "{v}");
+    for topic in [
+        "/defnet/depth/k5",
+        "/defnet/depth/k5@reliable",
+        "/defnet/forecast/k5",
+        "/defnet/forecast/k10",
+    ] {
+        let got = r[topic].as_array().unwrap();
+        assert_eq!(got.len() as u64, published, "{topic}");
+        assert!(
+            got.iter().all(|m| m["width"] == 1242 && m["height"] == 375),
+            "{topic}"
+        );
+    }
+}
+
 fn rss_kib(pid: u32) -> Option<u64> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     s.lines()

@@ -6,3 +6,4 @@ pub mod ipc;
 pub mod node;
 pub mod play;
 pub mod recorder;
+mod shm;

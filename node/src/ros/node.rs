@@ -577,7 +577,7 @@ fn model_thread(
             }
             if let Some(i) = &mut ipc {
                 if let Err(e) = i.publish(f) {
-                    tracing::warn!("iceoryx2: {e:#}");
+                    tracing::error!("iceoryx2: {e:#}");
                 }
             }
             lock(&shared.diag).forecast_out(f.received.elapsed().as_secs_f64());
