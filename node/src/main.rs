@@ -78,7 +78,14 @@ enum BenchCommand {
         /// Horizon to time.
         #[arg(long, default_value_t = 5)]
         k: usize,
-        /// Also write the results as JSON.
+        /// First search the peak input rate (at most 5 % of forecasts missed) between these
+        /// bounds, Hz, by bisection (`--peak` alone: 5,100, as ros2_benchmark).
+        #[arg(long, value_delimiter = ',', num_args = 0..=2, default_missing_value = "5,100")]
+        peak: Option<Vec<f64>>,
+        /// Runs per fixed rate; from 3 on the summary drops the best and the worst.
+        #[arg(long, default_value_t = 1)]
+        iterations: usize,
+        /// Also write the results as JSON (with the configuration and the bag's CRC-32).
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -931,19 +938,28 @@ fn main() -> Result<()> {
                     rates,
                     frames,
                     k,
+                    peak,
+                    iterations,
                     json,
                 },
         } => {
-            let rows = defnet::bench::node::bench_node(&defnet::bench::node::NodeBenchOptions {
+            let peak = match peak.as_deref() {
+                None => None,
+                Some([lo, hi]) if *lo > 0.0 && hi >= lo => Some((*lo, *hi)),
+                Some(other) => anyhow::bail!("--peak LO,HI needs 0 < LO <= HI, got {other:?}"),
+            };
+            let report = defnet::bench::node::bench_node(&defnet::bench::node::NodeBenchOptions {
                 bag,
                 params,
                 rates,
                 frames,
                 k,
+                peak,
+                iterations,
             })?;
-            println!("{}", defnet::bench::node::markdown(&rows));
+            println!("{}", defnet::bench::node::markdown(&report));
             if let Some(j) = json {
-                std::fs::write(&j, serde_json::to_string_pretty(&rows)?)?;
+                std::fs::write(&j, serde_json::to_string_pretty(&report)?)?;
             }
         }
         Command::Bench {

@@ -5,5 +5,6 @@
 pub mod flow;
 pub mod model;
 pub mod node;
+pub mod peak;
 
 pub use model::{bench_model, ModelBench};

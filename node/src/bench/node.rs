@@ -5,6 +5,7 @@
 //! output paths side by side. Input stamps are rewritten to the send time, so latency is
 //! end to end on one host clock.
 
+use crate::bench::peak::{passes, trimmed_mean, PeakSearch};
 use crate::pipeline::diagnostics::Percentiles;
 use crate::pipeline::params::NodeParams;
 use crate::ros::dds;
@@ -32,6 +33,11 @@ pub struct NodeBenchOptions {
     pub frames: usize,
     /// Horizon whose outputs are timed.
     pub k: usize,
+    /// Search the peak input rate between these bounds first, Hz (ros2_benchmark's
+    /// 5 to 100 Hz by default on the command line).
+    pub peak: Option<(f64, f64)>,
+    /// Runs per fixed rate; from 3 on, the summary drops the best and the worst.
+    pub iterations: usize,
 }
 
 /// One output path at one rate.
@@ -60,7 +66,21 @@ pub struct RateStats {
     pub ipc: PathStats,
     /// The node's CPU time over wall time (1.0 = one core).
     pub node_cpu_cores: f64,
+    pub phase: Phase,
+    /// Which iteration of its rate (fixed rates).
+    pub iteration: usize,
 }
+
+/// Which part of the benchmark a run belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    PeakSearch,
+    Fixed,
+}
+
+/// The peak search stops when its bracket is this narrow, Hz.
+pub const PEAK_RESOLUTION_HZ: f64 = 1.0;
 
 type Arrivals = Arc<Mutex<Vec<(i64, i64)>>>;
 
@@ -137,7 +157,7 @@ fn stats(arrivals: &[(i64, i64)], sent: &[i64], expected: usize) -> PathStats {
 
 /// Runs the benchmark. The node and this process use the params' discovery range
 /// (localhost in every shipped config).
-pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
+pub fn bench_node(opts: &NodeBenchOptions) -> Result<NodeBenchReport> {
     let params = NodeParams::from_file(&opts.params)?;
     if !params.horizons.contains(&opts.k) {
         bail!("the params do not forecast k={}", opts.k);
@@ -246,11 +266,10 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
         let span = frames.len();
         // Frames before the first forecast (the built-in flow has none for the first).
         let first_forecast = if builtin { 10usize } else { 9 };
-        let mut out = Vec::new();
-        // A warm-up run (discarded), then each rate.
-        let mut runs: Vec<(f64, usize, bool)> = vec![(10.0, 20, false)];
-        runs.extend(opts.rates.iter().map(|&r| (r, opts.frames, true)));
-        for (rate, n, keep) in runs {
+        let (pi, pf, pc, dds_arrivals, ipc_arrivals, frames, info) =
+            (&pi, &pf, &pc, &dds_arrivals, &ipc_arrivals, &frames, &info);
+        // One run at `rate` (0: flat out) of `n` frames.
+        let run = |rate: f64, n: usize| async move {
             // A 2 s pause between runs: the node sees a gap and restarts its window.
             tokio::time::sleep(Duration::from_secs(2)).await;
             let cpu0 = cpu_seconds(pid);
@@ -269,7 +288,7 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
                 ci.header.stamp = stamp;
                 let _ = pc.publish(ci);
                 let _ = pi.publish(img);
-                if let Some(pf) = &pf {
+                if let Some(pf) = pf {
                     let _ = pf.publish(fl);
                 }
                 sent.push(stamp.as_nanos());
@@ -301,14 +320,10 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
                 (Some(a), Some(b)) => (b - a) / wall,
                 _ => f64::NAN,
             };
-            if !keep {
-                continue;
-            }
-            let window = first_forecast;
-            let expected = n.saturating_sub(window);
+            let expected = n.saturating_sub(first_forecast);
             let d = dds_arrivals.lock().map(|a| a.clone()).unwrap_or_default();
             let i = ipc_arrivals.lock().map(|a| a.clone()).unwrap_or_default();
-            out.push(RateStats {
+            RateStats {
                 requested_hz: rate,
                 input_hz: n as f64 / send_s,
                 frames: n,
@@ -316,9 +331,40 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
                 dds: stats(&d, &sent, expected),
                 ipc: stats(&i, &sent, expected),
                 node_cpu_cores: cpu,
-            });
+                phase: Phase::Fixed,
+                iteration: 0,
+            }
+        };
+        // A warm-up run (discarded), then the peak search, then each rate.
+        run(10.0, 20).await;
+        let mut out = Vec::new();
+        let mut search = opts
+            .peak
+            .map(|(lo, hi)| PeakSearch::new(lo, hi, PEAK_RESOLUTION_HZ));
+        if let Some(search) = &mut search {
+            while let Some(rate) = search.next() {
+                let mut r = run(rate, opts.frames).await;
+                let passed = passes(r.dds.missed, r.expected);
+                tracing::info!(
+                    rate,
+                    missed = r.dds.missed,
+                    expected = r.expected,
+                    passed,
+                    "peak search"
+                );
+                search.record(rate, passed);
+                r.phase = Phase::PeakSearch;
+                out.push(r);
+            }
         }
-        Ok::<_, anyhow::Error>(out)
+        for &rate in &opts.rates {
+            for iteration in 0..opts.iterations.max(1) {
+                let mut r = run(rate, opts.frames).await;
+                r.iteration = iteration;
+                out.push(r);
+            }
+        }
+        Ok::<_, anyhow::Error>((out, search))
     });
     stop.store(true, Ordering::SeqCst);
     match ipc_thread.join() {
@@ -327,20 +373,152 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<Vec<RateStats>> {
         Ok(Ok(())) => {}
     }
     drop(child);
-    result
+    let (runs, search) = result?;
+    let summary = summarise(&runs);
+    Ok(NodeBenchReport {
+        machine: Machine::here(),
+        bag: opts.bag.display().to_string(),
+        bag_crc32: bag_crc32(&opts.bag)?,
+        params_file: opts.params.display().to_string(),
+        params,
+        frames_per_run: opts.frames,
+        iterations: opts.iterations.max(1),
+        peak_hz: search.as_ref().and_then(PeakSearch::peak),
+        peak_search: search.map(|s| s.tried),
+        runs,
+        summary,
+    })
+}
+
+/// Everything a run of `defnet bench node` measured, with the configuration it ran under.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NodeBenchReport {
+    pub machine: Machine,
+    pub bag: String,
+    /// CRC-32 of the bag's files (in name order), hex: which bytes were replayed.
+    pub bag_crc32: String,
+    pub params_file: String,
+    pub params: NodeParams,
+    pub frames_per_run: usize,
+    pub iterations: usize,
+    /// Highest input rate with at most 5 % of the forecasts missed (None: not searched, or
+    /// not even the lowest rate).
+    pub peak_hz: Option<f64>,
+    /// Every rate the search tried and whether it passed.
+    pub peak_search: Option<Vec<(f64, bool)>>,
+    pub runs: Vec<RateStats>,
+    /// Per fixed rate, over its iterations without the best and the worst.
+    pub summary: Vec<RateSummary>,
+}
+
+/// Where the benchmark ran.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Machine {
+    pub cpus: usize,
+    pub cpu_model: String,
+}
+
+impl Machine {
+    fn here() -> Self {
+        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("model name"))
+                    .and_then(|l| l.split(':').nth(1))
+                    .map(|m| m.trim().to_string())
+            })
+            .unwrap_or_default();
+        Machine {
+            cpus: std::thread::available_parallelism().map_or(0, |n| n.get()),
+            cpu_model,
+        }
+    }
+}
+
+/// One fixed rate over its iterations (trimmed means: best and worst dropped from 3 on).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RateSummary {
+    pub requested_hz: f64,
+    pub iterations: usize,
+    pub input_hz: f64,
+    pub dds_missed: f64,
+    pub dds_latency_p50_ms: f64,
+    pub dds_latency_p99_ms: f64,
+    pub ipc_missed: f64,
+    pub ipc_latency_p50_ms: f64,
+    pub ipc_latency_p99_ms: f64,
+    pub node_cpu_cores: f64,
+}
+
+fn summarise(runs: &[RateStats]) -> Vec<RateSummary> {
+    let mut rates: Vec<f64> = Vec::new();
+    for r in runs.iter().filter(|r| r.phase == Phase::Fixed) {
+        if !rates.contains(&r.requested_hz) {
+            rates.push(r.requested_hz);
+        }
+    }
+    rates
+        .into_iter()
+        .map(|rate| {
+            let of: Vec<&RateStats> = runs
+                .iter()
+                .filter(|r| r.phase == Phase::Fixed && r.requested_hz == rate)
+                .collect();
+            let m = |f: &dyn Fn(&RateStats) -> f64| {
+                trimmed_mean(&of.iter().map(|r| f(r)).collect::<Vec<_>>()).unwrap_or(f64::NAN)
+            };
+            RateSummary {
+                requested_hz: rate,
+                iterations: of.len(),
+                input_hz: m(&|r| r.input_hz),
+                dds_missed: m(&|r| r.dds.missed as f64),
+                dds_latency_p50_ms: m(&|r| r.dds.latency_ms.p50),
+                dds_latency_p99_ms: m(&|r| r.dds.latency_ms.p99),
+                ipc_missed: m(&|r| r.ipc.missed as f64),
+                ipc_latency_p50_ms: m(&|r| r.ipc.latency_ms.p50),
+                ipc_latency_p99_ms: m(&|r| r.ipc.latency_ms.p99),
+                node_cpu_cores: m(&|r| r.node_cpu_cores),
+            }
+        })
+        .collect()
+}
+
+/// CRC-32 over the bytes of a bag's files in name order, hex.
+fn bag_crc32(bag: &std::path::Path) -> Result<String> {
+    let mut files: Vec<PathBuf> = if bag.is_dir() {
+        std::fs::read_dir(bag)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect()
+    } else {
+        vec![bag.to_path_buf()]
+    };
+    files.sort();
+    let mut h = crc32fast::Hasher::new();
+    for f in files {
+        h.update(&std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?);
+    }
+    Ok(format!("{:08x}", h.finalize()))
 }
 
 /// The results as a Markdown table.
-pub fn markdown(rows: &[RateStats]) -> String {
+pub fn markdown(report: &NodeBenchReport) -> String {
+    let rows = &report.runs;
     let mut s = String::from(
         "| input Hz (achieved) | path | received / expected | output Hz | latency p50 / p90 / p99 / max ms | jitter ms | node CPU (cores) |\n|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
-        let req = if r.requested_hz > 0.0 {
-            format!("{:.0}", r.requested_hz)
+        let mut req = if r.requested_hz > 0.0 {
+            format!("{:.1}", r.requested_hz)
         } else {
             "flat out".into()
         };
+        match r.phase {
+            Phase::PeakSearch => req += " (search)",
+            Phase::Fixed if report.iterations > 1 => req += &format!(" #{}", r.iteration + 1),
+            Phase::Fixed => {}
+        }
         for (name, p) in [("DDS", &r.dds), ("iceoryx2", &r.ipc)] {
             let l = &p.latency_ms;
             s += &format!(
@@ -358,5 +536,47 @@ pub fn markdown(rows: &[RateStats]) -> String {
             );
         }
     }
+    if let Some(tried) = &report.peak_search {
+        let t: Vec<String> = tried
+            .iter()
+            .map(|(r, ok)| format!("{r:.1} Hz {}", if *ok { "pass" } else { "fail" }))
+            .collect();
+        s += &format!(
+            "\nPeak input rate (at most 5 % of forecasts missed on DDS): {} ({})\n",
+            report
+                .peak_hz
+                .map_or("below the search range".to_string(), |p| format!(
+                    "{p:.1} Hz"
+                )),
+            t.join(", ")
+        );
+    }
+    if report.iterations > 1 {
+        s += &format!(
+            "\nPer rate over {} iterations, best and worst dropped (from 3 on):\n\n| input Hz | DDS missed | DDS p50 / p99 ms | iceoryx2 missed | iceoryx2 p50 / p99 ms | node CPU |\n|---|---|---|---|---|---|\n",
+            report.iterations
+        );
+        for r in &report.summary {
+            s += &format!(
+                "| {:.1} | {:.1} | {:.1} / {:.1} | {:.1} | {:.1} / {:.1} | {:.2} |\n",
+                r.requested_hz,
+                r.dds_missed,
+                r.dds_latency_p50_ms,
+                r.dds_latency_p99_ms,
+                r.ipc_missed,
+                r.ipc_latency_p50_ms,
+                r.ipc_latency_p99_ms,
+                r.node_cpu_cores
+            );
+        }
+    }
+    s += &format!(
+        "\nMachine: {} ({} CPUs); bag {} (crc32 {}), params {}\n",
+        report.machine.cpu_model,
+        report.machine.cpus,
+        report.bag,
+        report.bag_crc32,
+        report.params_file
+    );
     s
 }
