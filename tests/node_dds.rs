@@ -32,6 +32,31 @@ impl Drop for KillOnPanic {
     }
 }
 
+/// `launch-configs/ci.yaml` with one `key: value` line set (replaced where ci.yaml has the
+/// key, else added; dotted keys work), written into `dir`.
+fn ci_params_with(dir: &std::path::Path, line: &str) -> std::path::PathBuf {
+    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
+    let key = line.split(':').next().unwrap().trim();
+    let mut replaced = false;
+    let mut text: String = ci
+        .lines()
+        .map(|l| {
+            if l.trim_start().starts_with(&format!("{key}:")) {
+                replaced = true;
+                format!("    {line}\n")
+            } else {
+                format!("{l}\n")
+            }
+        })
+        .collect();
+    if !replaced {
+        text += &format!("    {line}\n");
+    }
+    let path = dir.join("params.yaml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
 fn start_node(ns: &NetNs, args: &[&str], log: &std::path::Path) -> Child {
     start_node_with(ns, &repo().join("launch-configs/ci.yaml"), args, log)
 }
@@ -129,10 +154,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("recorded.mcap");
     let log = dir.path().join("node.log");
-    // ci.yaml with point clouds on.
-    let params = dir.path().join("points.yaml");
-    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
-    std::fs::write(&params, format!("{ci}\n    points.enabled: true\n")).unwrap();
+    let params = ci_params_with(dir.path(), "points.enabled: true");
     let mut node = start_node_with(&ns, &params, &["--record", rec.to_str().unwrap()], &log);
     let _kill_node = KillOnPanic(node.id());
 
@@ -445,9 +467,7 @@ fn defnet_play_into_the_node_gives_the_replay_forecasts() {
     let rec = dir.path().join("recorded.mcap");
     let log = dir.path().join("node.log");
     // On the sim time that `defnet play --clock` publishes.
-    let params = dir.path().join("sim.yaml");
-    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
-    std::fs::write(&params, format!("{ci}\n    use_sim_time: true\n")).unwrap();
+    let params = ci_params_with(dir.path(), "use_sim_time: true");
     let mut node = start_node_with(&ns, &params, &["--record", rec.to_str().unwrap()], &log);
     let _kill_node = KillOnPanic(node.id());
     // Half the recorded rate (5 Hz, as the Cyclone test) so that this machine keeps up.
@@ -508,9 +528,7 @@ fn use_sim_time_follows_clock_from_a_cyclone_peer() {
     let ns = NetNs::new("simtime");
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
-    let params = dir.path().join("sim.yaml");
-    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
-    std::fs::write(&params, format!("{ci}\n    use_sim_time: true\n")).unwrap();
+    let params = ci_params_with(dir.path(), "use_sim_time: true");
     let mut node = start_node_with(&ns, &params, &[], &log);
     let _kill_node = KillOnPanic(node.id());
     // The drive at half its recorded rate, with the bag's time on /clock
@@ -658,14 +676,7 @@ fn camera_size_images_cross_dds_both_ways() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let params = dir.path().join("camera.yaml");
-    let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
-    assert!(ci.contains("output_resolution: model"));
-    std::fs::write(
-        &params,
-        ci.replace("output_resolution: model", "output_resolution: camera"),
-    )
-    .unwrap();
+    let params = ci_params_with(dir.path(), "output_resolution: camera");
     let log = dir.path().join("node.log");
     let mut node = start_node_with(&ns, &params, &[], &log);
     let _kill_node = KillOnPanic(node.id());

@@ -361,17 +361,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
                     }
                     diag.report(stamp, period_s, &p.node_name)
                 };
-                if let Some(rec) = &rec {
-                    rec.send(
-                        &p.topics.diagnostics,
-                        BagQos::reliable(10),
-                        now_ns(),
-                        &report,
-                    );
-                }
-                if let Err(e) = diag_pub.publish(report) {
-                    tracing::warn!("publishing diagnostics: {e:?}");
-                }
+                send_diagnostics(report, rec.as_ref(), &diag_pub, &p.topics.diagnostics);
             }
         }));
     }
@@ -409,17 +399,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
             .filter(|d| *d > 0)
             .map_or(p.diagnostics_period_s, |d| (d as f64 * 1e-9).max(1e-3));
         let report = lock(&shared.diag).report(Time::from_nanos(now), period_s, &p.node_name);
-        if let Some(rec) = &rec {
-            rec.send(
-                &p.topics.diagnostics,
-                BagQos::reliable(10),
-                now_ns(),
-                &report,
-            );
-        }
-        if let Err(e) = diag_pub.publish(report) {
-            tracing::warn!("publishing diagnostics: {e:?}");
-        }
+        send_diagnostics(report, rec.as_ref(), &diag_pub, &p.topics.diagnostics);
     }
     drop(rec);
     if let Some(r) = recorder {
@@ -458,6 +438,21 @@ async fn wait_for_stop(duration: Option<Duration>, fatal: &tokio::sync::Notify) 
         _ = fatal.notified() => {},
     }
     Ok(())
+}
+
+/// Records (with `--record`) and publishes one diagnostics report on `topic`.
+fn send_diagnostics(
+    report: DiagnosticArray,
+    rec: Option<&RecordSender>,
+    publisher: &Publisher<DiagnosticArray>,
+    topic: &str,
+) {
+    if let Some(rec) = rec {
+        rec.send(topic, BagQos::reliable(10), now_ns(), &report);
+    }
+    if let Err(e) = publisher.publish(report) {
+        tracing::warn!("publishing diagnostics: {e:?}");
+    }
 }
 
 /// Per horizon: depth image, DepthForecast, the depth image's CameraInfo and (with
