@@ -57,6 +57,25 @@ fn ci_params_with(dir: &std::path::Path, line: &str) -> std::path::PathBuf {
     path
 }
 
+/// Stops the node with SIGINT, checks that it exited cleanly, and returns its log.
+fn stop_node(node: &mut Child, log: &std::path::Path) -> String {
+    signal(node, "-INT");
+    let status = wait_exit(node, Duration::from_secs(20));
+    let node_log = std::fs::read_to_string(log).unwrap_or_default();
+    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    node_log
+}
+
+/// The Cyclone peer's JSON report, once it exited cleanly.
+fn peer_report(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "peer failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("peer report")
+}
+
 fn start_node(ns: &NetNs, args: &[&str], log: &std::path::Path) -> Child {
     start_node_with(ns, &repo().join("launch-configs/ci.yaml"), args, log)
 }
@@ -224,10 +243,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         String::from_utf8_lossy(&out.stderr)
     );
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("peer report");
-    signal(&node, "-INT");
-    let status = wait_exit(&mut node, Duration::from_secs(20));
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    let node_log = stop_node(&mut node, &log);
 
     // Matched both ways before anything was sent, and the whole drive went out.
     for t in ["image", "flow", "camera_info"] {
@@ -491,10 +507,7 @@ fn defnet_play_into_the_node_gives_the_replay_forecasts() {
     // 14 s of bag time at 40 Hz of wall time and half speed: about 280 clock messages.
     assert!(summary["clock_messages"].as_u64() > Some(200), "{summary}");
     std::thread::sleep(Duration::from_secs(3));
-    signal(&node, "-INT");
-    let status = wait_exit(&mut node, Duration::from_secs(20));
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    let node_log = stop_node(&mut node, &log);
     let d = last_diagnostics(&rec);
     let num = |k: &str| -> i64 { d[k].parse().unwrap() };
     let (frames, skipped) = (num("frames_in"), num("skipped_behind"));
@@ -539,16 +552,8 @@ fn use_sim_time_follows_clock_from_a_cyclone_peer() {
     )
     .output()
     .expect("run cyclone peer");
-    signal(&node, "-INT");
-    let status = wait_exit(&mut node, Duration::from_secs(20));
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "node exit {status:?}\n{node_log}");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    stop_node(&mut node, &log);
+    let report = peer_report(&out);
     let images: Vec<i64> = report["image_stamps"]
         .as_array()
         .unwrap()
@@ -636,10 +641,7 @@ fn a_dev_shm_too_small_for_iceoryx2_is_a_clear_error_and_dds_goes_on() {
         String::from_utf8_lossy(&out.stderr)
     );
     std::thread::sleep(Duration::from_secs(2));
-    signal(&node, "-INT");
-    let status = wait_exit(&mut node, Duration::from_secs(20));
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "node exit {status:?}\n{node_log}");
+    let node_log = stop_node(&mut node, &log);
     // One error per horizon, naming /dev/shm and what to do; nothing more about it.
     let errors: Vec<&str> = node_log
         .lines()
@@ -692,16 +694,8 @@ fn camera_size_images_cross_dds_both_ways() {
         .env("CYCLONEDDS_URI", uri)
         .output()
         .expect("run cyclone peer");
-    signal(&node, "-INT");
-    let status = wait_exit(&mut node, Duration::from_secs(20));
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "node exit {status:?}\n{node_log}");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    stop_node(&mut node, &log);
+    let report = peer_report(&out);
     let r = &report["received"];
     let v = &r["/diagnostics"].as_array().unwrap().last().unwrap()["values"];
     let num = |k: &str| -> u64 { v[k].as_str().unwrap().parse().unwrap() };
@@ -772,12 +766,7 @@ fn soak_two_minutes_at_10_hz() {
     let status = wait_exit(&mut node, Duration::from_secs(20));
     let node_log = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "{node_log}");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = peer_report(&out);
     let sent = report["sent"]["image"].as_u64().unwrap();
     assert!(sent >= 1190, "a 2-minute drive at 10 Hz: {sent}");
 
