@@ -3,6 +3,7 @@
 
 use crate::model::preprocess::rescale_intrinsics;
 use crate::pipeline::params::NodeParams;
+use crate::ros::clock::wall_ns;
 use crate::ros::dds;
 use anyhow::{anyhow, Result};
 use defnet_msgs::defnet_msgs::DepthForecast;
@@ -77,13 +78,6 @@ fn split(r: Result<Option<f64>, PlanningError>) -> (Option<f64>, Option<String>)
             (None, Some(e.to_string()))
         }
     }
-}
-
-fn wall_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
 }
 
 /// Prints (via `emit`) up to `count` forecasts of horizon `k`, waiting at most `timeout` in

@@ -253,7 +253,8 @@ fn scan(path: &Path) -> Result<FileSummary, BagError> {
     Ok(s)
 }
 
-fn human_size(bytes: u64) -> String {
+/// Bytes in binary units (`6.3 MiB`), as `ros2 bag info` prints sizes.
+pub(crate) fn human_size(bytes: u64) -> String {
     const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
     let mut v = bytes as f64;
     let mut unit = 0;

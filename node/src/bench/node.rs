@@ -8,6 +8,7 @@
 use crate::bench::peak::{passes, trimmed_mean, PeakSearch};
 use crate::pipeline::diagnostics::Percentiles;
 use crate::pipeline::params::NodeParams;
+use crate::ros::clock::wall_ns;
 use crate::ros::dds;
 use anyhow::{anyhow, bail, Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
@@ -83,13 +84,6 @@ pub enum Phase {
 pub const PEAK_RESOLUTION_HZ: f64 = 1.0;
 
 type Arrivals = Arc<Mutex<Vec<(i64, i64)>>>;
-
-fn wall_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
-}
 
 fn cpu_seconds(pid: u32) -> Option<f64> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;

@@ -4,6 +4,7 @@
 // Shared memory is only touched through iceoryx2's initialising writes.
 #![forbid(unsafe_code)]
 
+use crate::bag::info::human_size as human;
 use crate::pipeline::outputs::ForecastOutput;
 use anyhow::{anyhow, Result};
 use defnet_msgs::ipc::{open_services, DepthEvents, DepthHeader, DepthService, ServiceConfig};
@@ -26,15 +27,6 @@ pub struct IpcOutputs {
     horizons: BTreeMap<usize, Horizon>,
     cfg: ServiceConfig,
     _node: Node<ipc::Service>,
-}
-
-/// Bytes as MiB, or KiB below one MiB.
-fn human(b: u64) -> String {
-    if b >= 1 << 20 {
-        format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
-    } else {
-        format!("{:.0} KiB", b as f64 / 1024.0)
-    }
 }
 
 /// Where iceoryx2 keeps its shared memory on Linux.

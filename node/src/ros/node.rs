@@ -61,11 +61,9 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Wall time for recording log times, nanoseconds.
 fn now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    u64::try_from(super::clock::wall_ns()).unwrap_or(0)
 }
 
 /// Environment variable for tests: the model thread panics at this frame (1-based), as a
