@@ -397,22 +397,14 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
         assert_eq!(r["rosbags"][topic], n, "{r}");
         assert_eq!(r["mcap_ros2"][topic], n, "{r}");
     }
-    assert_eq!(
-        r["types"]["/defnet/forecast/k5"],
-        "defnet_msgs/msg/DepthForecast"
-    );
-    assert_eq!(
-        r["types"]["/diagnostics"],
-        "diagnostic_msgs/msg/DiagnosticArray"
-    );
-    assert_eq!(
-        r["types"]["/defnet/depth/k5/camera_info"],
-        "sensor_msgs/msg/CameraInfo"
-    );
-    assert_eq!(
-        r["types"]["/defnet/points/k5"],
-        "sensor_msgs/msg/PointCloud2"
-    );
+    for (topic, ty) in [
+        ("/defnet/forecast/k5", "defnet_msgs/msg/DepthForecast"),
+        ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
+        ("/defnet/depth/k5/camera_info", "sensor_msgs/msg/CameraInfo"),
+        ("/defnet/points/k5", "sensor_msgs/msg/PointCloud2"),
+    ] {
+        assert_eq!(r["types"][topic], ty, "{topic}");
+    }
 }
 
 #[test]

@@ -65,13 +65,18 @@ impl ForecastOutput {
 
     /// `sensor_msgs/Image` 32FC1 stamped at the target time.
     pub fn image_msg(&self) -> Image {
+        self.image_msg_of(&self.depth_values())
+    }
+
+    /// [`ForecastOutput::image_msg`] of depth values already copied out of the tensor
+    /// ([`ForecastOutput::depth_values`]), for callers that need them for more than one message.
+    pub fn image_msg_of(&self, v: &[f32]) -> Image {
         let header = Header {
             stamp: Time::from_nanos(self.target_stamp_ns()),
             frame_id: self.frame_id.clone(),
         };
-        let v = self.depth_values();
         let mut data = Vec::with_capacity(v.len() * 4);
-        for x in &v {
+        for x in v {
             data.extend_from_slice(&x.to_le_bytes());
         }
         Image {
@@ -97,10 +102,12 @@ impl ForecastOutput {
         CameraInfo::pinhole(header, self.width, self.height, fx, fy, cx, cy)
     }
 
-    /// `sensor_msgs/PointCloud2` of the depth image: the same stamp and frame id, float32
-    /// x, y, z in the optical frame (REP 103), one point per valid pixel of `opts`' grid.
+    /// `sensor_msgs/PointCloud2` of the depth values `depth` ([`ForecastOutput::depth_values`]):
+    /// the image's stamp and frame id, float32 x, y, z in the optical frame (REP 103), one
+    /// point per valid pixel of `opts`' grid.
     pub fn points_msg(
         &self,
+        depth: &[f32],
         opts: &defnet_msgs::points::PointsOptions,
     ) -> Result<defnet_msgs::sensor_msgs::PointCloud2, defnet_msgs::points::PointsError> {
         let header = Header {
@@ -109,7 +116,7 @@ impl ForecastOutput {
         };
         defnet_msgs::points::depth_to_points(
             header,
-            &self.depth_values(),
+            depth,
             self.width as usize,
             self.height as usize,
             self.intrinsics,

@@ -326,11 +326,13 @@ pub fn replay(bag: &Path, params: &NodeParams, opts: &ReplayOptions) -> Result<R
             writer.write(id, log, &flow)?;
         }
         for f in &out {
-            let img = f.image_msg();
+            // Copied out of the tensor once, for the image and the cloud.
+            let depth = f.depth_values();
+            let img = f.image_msg_of(&depth);
             writer.write(outputs.camera_info[&f.k], log, &f.camera_info_msg())?;
             writer.write(outputs.depth[&f.k], log, &img)?;
             if let Some(&id) = outputs.points.get(&f.k) {
-                writer.write(id, log, &f.points_msg(&params.points.options())?)?;
+                writer.write(id, log, &f.points_msg(&depth, &params.points.options())?)?;
             }
             writer.write(outputs.forecast[&f.k], log, &f.forecast_msg_with(img))?;
             accuracy.forecast(f);

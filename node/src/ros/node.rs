@@ -522,19 +522,21 @@ fn model_thread(
         }
         for f in &done.outputs {
             if let Some((pi, pf, pc, pp)) = outputs.get(&f.k) {
-                let img = f.image_msg();
+                // Copied out of the tensor once, for the image and the cloud.
+                let depth = f.depth_values();
+                let img = f.image_msg_of(&depth);
                 let fc = f.forecast_msg_with(img.clone());
                 let info = f.camera_info_msg();
                 // The forecast's own size and intrinsics: an error here is a bug, not input.
-                let points = pp
-                    .as_ref()
-                    .and_then(|_| match f.points_msg(&p.points.options()) {
-                        Ok(c) => Some(c),
-                        Err(e) => {
-                            tracing::error!("point cloud of k={}: {e}", f.k);
-                            None
-                        }
-                    });
+                let points =
+                    pp.as_ref()
+                        .and_then(|_| match f.points_msg(&depth, &p.points.options()) {
+                            Ok(c) => Some(c),
+                            Err(e) => {
+                                tracing::error!("point cloud of k={}: {e}", f.k);
+                                None
+                            }
+                        });
                 if let Some(rec) = &rec {
                     let t = now_ns();
                     rec.send(&p.topics.depth(f.k), out_bag_qos.clone(), t, &img);
