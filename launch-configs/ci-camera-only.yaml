@@ -3,7 +3,7 @@
 # replay (bags/golden/sample_builtin_flow_forecasts.mcap) uses it.
 defnet:
   ros__parameters:
-    weights: models
+    weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file
     device: cpu
     precision: f32
     horizons: [5, 10]

@@ -2,7 +2,7 @@
 # every frame kept (deep queue), model-size outputs. Tests may override single keys.
 defnet:
   ros__parameters:
-    weights: models
+    weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file
     device: cpu
     precision: f32
     horizons: [5, 10]

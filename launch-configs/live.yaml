@@ -4,7 +4,7 @@
 # Every key is optional; `defnet node --params FILE --print-params` lists them all.
 defnet:
   ros__parameters:
-    weights: models
+    weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file
     device: auto            # cuda when available, else cpu
     precision: f32          # bf16 on CPU or CUDA, f16 on CUDA only
     cpu_threads: 1          # libtorch CPU threads (0: one per core); 1 halved latency on 2 cores

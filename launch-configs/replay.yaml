@@ -3,7 +3,7 @@
 # Every key is optional; `defnet node --print-params` lists them all with their defaults.
 defnet:
   ros__parameters:
-    weights: models
+    weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file
     device: auto
     precision: f32
     cpu_threads: 0          # replay runs alone: libtorch's default, one thread per core

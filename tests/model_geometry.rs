@@ -2,12 +2,12 @@
 //! the true depth and pose explains the next frame far better than not warping, and gradients
 //! reach depth and pose.
 
-use defnet::model::geometry::inverse_warp;
-use defnet::model::losses::{
+use defnet_model::geometry::inverse_warp;
+use defnet_model::losses::{
     photometric_error, pyramid_photometric_loss, transform_from_vec, LossWeights, Views,
 };
-use defnet::synth::render::Scene;
-use defnet::synth::{build_scene, SynthParams};
+use defnet_synth::render::Scene;
+use defnet_synth::{build_scene, SynthParams};
 use nalgebra::Isometry3;
 use tch::{Kind, Tensor};
 

@@ -4,21 +4,21 @@
 mod common;
 
 use common::defnet;
-use defnet::bag::{BagReader, MessageFilter};
-use defnet::model::config::ModelConfig;
-use defnet::model::nets::{normalise, DeFNet, Oracle};
-use defnet::model::pose::{Pcab, PoseNet, PoseNetOptions};
-use defnet::model::train::{copy_matching, load_checkpoint, pose_widths, PoseSource};
-use defnet::synth::{write_sequence, SynthParams};
-use defnet::topics;
+use defnet_bag::{BagReader, MessageFilter};
+use defnet_model::config::ModelConfig;
+use defnet_model::nets::{normalise, DeFNet, Oracle};
+use defnet_model::pose::{Pcab, PoseNet, PoseNetOptions};
+use defnet_model::train::{copy_matching, load_checkpoint, pose_widths, PoseSource};
 use defnet_msgs::tf2_msgs::TFMessage;
+use defnet_msgs::topics;
+use defnet_synth::{write_sequence, SynthParams};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 /// The tiny preset's pose net on image pairs only.
 fn pose_options(pcab: bool, translation_scale: f64) -> PoseNetOptions {
     PoseNetOptions {
-        widths: pose_widths(defnet::model::config::Preset::Tiny),
+        widths: pose_widths(defnet_model::config::Preset::Tiny),
         pcab,
         translation_scale,
         flow: false,
@@ -156,9 +156,10 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let oracle = load_checkpoint(&models.join("oracle.safetensors")).unwrap();
+    let set = defnet_model::weights::WeightSet::Folder(models.clone());
+    let oracle = load_checkpoint(set.oracle()).unwrap();
     assert_eq!(oracle.options.pose_source, PoseSource::Learned);
-    let fc = load_checkpoint(&models.join("defnet_k5.safetensors")).unwrap();
+    let fc = load_checkpoint(set.forecaster(5)).unwrap();
     assert_eq!(
         fc.options.pose_source,
         PoseSource::Learned,
@@ -168,7 +169,7 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         oracle.options.pose_flow,
         "the pose net sees the flow by default"
     );
-    let ablation = load_checkpoint(&models.join("defnet_k5_noposeflow.safetensors")).unwrap();
+    let ablation = load_checkpoint(set.file("defnet_k5_noposeflow")).unwrap();
     assert!(!ablation.options.pose_flow, "inherited from its Oracle");
     assert_eq!(ablation.options.pose_translation_scale, 0.01);
     assert_eq!(oracle.options.pose_translation_scale, 1.0);

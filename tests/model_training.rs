@@ -4,12 +4,12 @@
 mod common;
 
 use common::{defnet, run_ok};
-use defnet::bag::{BagReader, BagWriter, MessageFilter, QosProfile};
-use defnet::model::config::ModelConfig;
-use defnet::model::nets::{normalise, DeFNet, Oracle};
-use defnet::model::train::copy_matching;
-use defnet::synth::{write_dataset, write_sequence, SynthParams};
-use defnet::topics;
+use defnet_bag::{BagReader, BagWriter, MessageFilter, QosProfile};
+use defnet_model::config::ModelConfig;
+use defnet_model::nets::{normalise, DeFNet, Oracle};
+use defnet_model::train::copy_matching;
+use defnet_msgs::topics;
+use defnet_synth::{write_dataset, write_sequence, SynthParams};
 use std::path::Path;
 use tch::{nn, Kind, Tensor};
 
@@ -205,7 +205,7 @@ fn shipped_weights_beat_copy_last_on_the_bundled_drive() {
 
 #[test]
 fn streaming_forecaster_equals_full_window_recompute() {
-    use defnet::model::forecaster::{Forecaster, Precision};
+    use defnet_model::forecaster::{Forecaster, Precision};
     tch::manual_seed(5);
     let cfg = ModelConfig::tiny(0);
     let mut f = Forecaster::untrained(&cfg, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
@@ -241,12 +241,13 @@ fn streaming_forecaster_equals_full_window_recompute() {
 
 #[test]
 fn shipped_weights_forecast_the_bundled_drive() {
-    use defnet::model::data::{load_sequence, DepthLabels};
-    use defnet::model::forecaster::{Forecaster, Precision};
+    use defnet_model::data::{load_sequence, DepthLabels};
+    use defnet_model::forecaster::{Forecaster, Precision};
     // The odometry set and the learned-pose set.
+    use defnet_model::weights::WeightSet;
     for models in [
-        common::repo().join("models"),
-        common::repo().join("models/learned"),
+        WeightSet::Builtin,
+        WeightSet::Folder(common::repo().join("models/learned")),
     ] {
         let mut f = Forecaster::load(&models, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
         let seq = load_sequence(
@@ -265,7 +266,7 @@ fn shipped_weights_forecast_the_bundled_drive() {
                 assert!(
                     lo >= 0.09 && hi <= 100.1 && lo < hi,
                     "{}, k={}: depth range {lo}..{hi}",
-                    models.display(),
+                    models,
                     out.k
                 );
                 forecasts += 1;
@@ -277,9 +278,11 @@ fn shipped_weights_forecast_the_bundled_drive() {
 
 #[test]
 fn shipped_learned_pose_net_follows_the_bundled_drives_odometry() {
-    let check = defnet::model::eval::pose_check(
+    let check = defnet_model::eval::pose_check(
         &common::repo().join("bags/sample"),
-        &common::repo().join("models/learned/oracle.safetensors"),
+        &common::repo()
+            .join("models/learned/oracle.safetensors")
+            .into(),
     )
     .unwrap()
     .expect("the bundled drive has /tf");
@@ -292,10 +295,10 @@ fn shipped_learned_pose_net_follows_the_bundled_drives_odometry() {
 
 #[test]
 fn bf16_forecasts_match_f32_on_the_cpu() {
-    use defnet::model::forecaster::{Forecaster, Precision};
+    use defnet_model::forecaster::{Forecaster, Precision};
     // Shipped weights and synthetic inputs: nothing depends on the global RNG, which tests
     // running in parallel share.
-    let models = common::repo().join("models");
+    let models = defnet_model::weights::WeightSet::Builtin;
     let run = |precision| {
         let mut f = Forecaster::load(&models, &[5], tch::Device::Cpu, precision).unwrap();
         let mut out = Vec::new();
@@ -319,8 +322,8 @@ fn bf16_forecasts_match_f32_on_the_cpu() {
 
 #[test]
 fn depth_to_logit_inverts_logit_to_depth() {
-    use defnet::model::nets::logit_to_depth;
-    use defnet::model::train::depth_to_logit;
+    use defnet_model::nets::logit_to_depth;
+    use defnet_model::train::depth_to_logit;
     for d in [0.5, 10.0, 60.0] {
         let logit = depth_to_logit(d, 0.1, 100.0);
         let back =
@@ -331,7 +334,7 @@ fn depth_to_logit_inverts_logit_to_depth() {
 
 #[test]
 fn unit_scale_removes_the_scale_of_each_image() {
-    use defnet::model::train::unit_scale;
+    use defnet_model::train::unit_scale;
     tch::manual_seed(9);
     let d = Tensor::rand([2, 1, 8, 16], (Kind::Float, tch::Device::Cpu)) * 20.0 + 1.0;
     let scaled = Tensor::cat(&[d.narrow(0, 0, 1) * 3.0, d.narrow(0, 1, 1) * 0.01], 0);

@@ -5,7 +5,7 @@
 mod common;
 
 use common::{cyclone_uri, python, repo, NetNs};
-use defnet::replay::compare::{compare, Tolerance};
+use defnet_node::replay::compare::{compare, Tolerance};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -364,7 +364,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
             assert_eq!(c["frame_id"], "camera_optical_frame");
         }
     }
-    let bag_info = defnet::replay::load_frames(&repo().join("bags/sample"))
+    let bag_info = defnet_node::replay::load_frames(&repo().join("bags/sample"))
         .unwrap()
         .0;
     for ci in r["/defnet/depth/k5/camera_info"].as_array().unwrap() {
@@ -406,7 +406,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
 
     // SIGINT finalised the recording, and the live forecasts equal the golden replay's.
     assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
-    let info = defnet::bag::BagInfo::read(&rec).unwrap().to_string();
+    let info = defnet_bag::BagInfo::read(&rec).unwrap().to_string();
     assert!(
         info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
         "{info}"
@@ -429,9 +429,9 @@ fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), p
         assert!(c.ok(), "{}", c.text());
     } else {
         let depth = |bag: &std::path::Path| {
-            defnet::bag::BagReader::open(bag)
+            defnet_bag::BagReader::open(bag)
                 .unwrap()
-                .messages(defnet::bag::MessageFilter::all().topics(["/defnet/depth/k5"]))
+                .messages(defnet_bag::MessageFilter::all().topics(["/defnet/depth/k5"]))
                 .map(|m| {
                     let img: defnet_msgs::sensor_msgs::Image = m.unwrap().decode().unwrap();
                     let v = img.to_f32(defnet_msgs::Encoding::F32C1).unwrap();
@@ -460,9 +460,9 @@ fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), p
 
 /// The last `/diagnostics` values recorded in `bag`.
 fn last_diagnostics(bag: &std::path::Path) -> BTreeMap<String, String> {
-    let last: defnet_msgs::diagnostic_msgs::DiagnosticArray = defnet::bag::BagReader::open(bag)
+    let last: defnet_msgs::diagnostic_msgs::DiagnosticArray = defnet_bag::BagReader::open(bag)
         .unwrap()
-        .messages(defnet::bag::MessageFilter::all().topics(["/diagnostics"]))
+        .messages(defnet_bag::MessageFilter::all().topics(["/diagnostics"]))
         .last()
         .expect("diagnostics recorded")
         .unwrap()
@@ -515,10 +515,10 @@ fn defnet_play_into_the_node_gives_the_replay_forecasts() {
     assert_eq!(num("forecasts_out"), 2 * (frames - 9 - skipped), "{d:?}");
     assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
     // The node's diagnostics followed play's /clock: stamped within the bag's time.
-    let bag = defnet::bag::BagInfo::read(repo().join("bags/sample")).unwrap();
-    let diag_stamps: Vec<i64> = defnet::bag::BagReader::open(&rec)
+    let bag = defnet_bag::BagInfo::read(repo().join("bags/sample")).unwrap();
+    let diag_stamps: Vec<i64> = defnet_bag::BagReader::open(&rec)
         .unwrap()
-        .messages(defnet::bag::MessageFilter::all().topics(["/diagnostics"]))
+        .messages(defnet_bag::MessageFilter::all().topics(["/diagnostics"]))
         .map(|m| {
             let a: defnet_msgs::diagnostic_msgs::DiagnosticArray = m.unwrap().decode().unwrap();
             a.header.stamp.as_nanos()

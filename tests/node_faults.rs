@@ -5,15 +5,15 @@
 mod common;
 
 use common::repo;
-use defnet::bag::{BagReader, BagWriter, MessageFilter};
-use defnet::pipeline::diagnostics::Reason;
-use defnet::pipeline::params::NodeParams;
-use defnet::pipeline::queue::{process_batch, FrameQueue};
-use defnet::pipeline::{Input, Pipeline};
-use defnet::replay::{replay, ReplayOptions};
+use defnet_bag::{BagReader, BagWriter, MessageFilter};
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_node::pipeline::diagnostics::Reason;
+use defnet_node::pipeline::params::NodeParams;
+use defnet_node::pipeline::queue::{process_batch, FrameQueue};
+use defnet_node::pipeline::{Input, Pipeline};
+use defnet_node::replay::{replay, ReplayOptions};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -24,7 +24,7 @@ struct Drive {
 }
 
 fn drive() -> Drive {
-    let (info, frames) = defnet::replay::load_frames(&repo().join("bags/sample")).unwrap();
+    let (info, frames) = defnet_node::replay::load_frames(&repo().join("bags/sample")).unwrap();
     Drive { info, frames }
 }
 
@@ -138,7 +138,7 @@ fn flow_at_half_size_is_resampled_and_another_aspect_ratio_is_dropped() {
 
     // The resampled half-size field is the full one at model size, to within the
     // subsampling (vectors rescaled to model pixels, not left in half-size pixels).
-    use defnet::model::preprocess::flow_tensor;
+    use defnet_model::preprocess::flow_tensor;
     let full = &d.frames[10].1;
     let (a, _) = flow_tensor(full, 64, 128).unwrap();
     let (b, _) = flow_tensor(&subsample(full, 2, 2), 64, 128).unwrap();
@@ -184,7 +184,7 @@ fn nan_and_inf_flow_is_repaired_and_counted() {
 
 #[test]
 fn frames_before_camera_info_are_held_briefly_then_dropped() {
-    use defnet::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
+    use defnet_node::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
     let d = drive();
     let mut p = pipeline();
     let out = feed(&mut p, None, &d.frames[..5]);
@@ -205,7 +205,7 @@ fn frames_before_camera_info_are_held_briefly_then_dropped() {
 
 #[test]
 fn a_camera_info_just_behind_the_first_frames_loses_nothing() {
-    use defnet::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
+    use defnet_node::pipeline::frontend::FRAMES_AWAITING_INFO as HELD;
     let d = drive();
     let mut p = pipeline();
     let mut n = total(&feed(&mut p, None, &d.frames[..HELD]));
@@ -461,7 +461,7 @@ fn camera_info_with_non_finite_or_zero_intrinsics_is_rejected_and_counted() {
 
 #[test]
 fn replay_at_a_rate_survives_a_bag_whose_log_times_go_backwards() {
-    use defnet::bag::BagWriterOptions;
+    use defnet_bag::BagWriterOptions;
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("backwards.mcap");
     let r = BagReader::open(repo().join("bags/sample")).unwrap();
@@ -521,17 +521,17 @@ fn replay_at_a_rate_survives_a_bag_whose_log_times_go_backwards() {
 /// Feeds `frames` through a front end and a supervised backend that panics at frame
 /// `panic_at`; returns forecasts per frame, or the error that stopped it.
 fn supervised(
-    policy: defnet::pipeline::params::ModelFailurePolicy,
+    policy: defnet_node::pipeline::params::ModelFailurePolicy,
     panic_at: u64,
     frames: usize,
 ) -> (
     Vec<usize>,
     Option<String>,
-    std::sync::Mutex<defnet::pipeline::diagnostics::Diagnostics>,
+    std::sync::Mutex<defnet_node::pipeline::diagnostics::Diagnostics>,
 ) {
-    use defnet::pipeline::diagnostics::Diagnostics;
-    use defnet::pipeline::supervisor::Supervisor;
-    use defnet::pipeline::{frontend_for, load_backend};
+    use defnet_node::pipeline::diagnostics::Diagnostics;
+    use defnet_node::pipeline::supervisor::Supervisor;
+    use defnet_node::pipeline::{frontend_for, load_backend};
     let d = drive();
     let mut params = NodeParams::from_file(&repo().join("launch-configs/ci.yaml")).unwrap();
     params.weights = repo().join("models");
@@ -562,8 +562,8 @@ fn supervised(
 
 #[test]
 fn a_model_panic_is_reported_at_once_and_the_backend_restarts() {
-    use defnet::pipeline::params::ModelFailurePolicy;
     use defnet_msgs::diagnostic_msgs::DiagnosticStatus;
+    use defnet_node::pipeline::params::ModelFailurePolicy;
     let (out, err, diag) = supervised(ModelFailurePolicy::Restart, 12, 30);
     assert_eq!(err, None);
     let mut diag = diag.into_inner().unwrap();
@@ -599,8 +599,8 @@ fn a_model_panic_is_reported_at_once_and_the_backend_restarts() {
 
 #[test]
 fn a_model_panic_under_on_model_failure_exit_stops_with_an_error() {
-    use defnet::pipeline::params::ModelFailurePolicy;
     use defnet_msgs::diagnostic_msgs::DiagnosticStatus;
+    use defnet_node::pipeline::params::ModelFailurePolicy;
     let (out, err, diag) = supervised(ModelFailurePolicy::Exit, 11, 30);
     assert_eq!(out.len(), 10, "stops at frame 11");
     let err = err.expect("an error");
@@ -691,7 +691,7 @@ fn in_encoding(img: &Image, enc: Encoding) -> Image {
             .chunks_exact(3)
             .flat_map(|p| [p[2], p[1], p[0]])
             .collect(),
-        Encoding::Mono8 => defnet::flow::Grey::from_rgb8(img.width, img.height, &rgb).data,
+        Encoding::Mono8 => defnet_flow::Grey::from_rgb8(img.width, img.height, &rgb).data,
         _ => unreachable!(),
     };
     Image::from_bytes(img.header.clone(), img.width, img.height, enc, data).unwrap()
@@ -762,8 +762,8 @@ fn builtin_flow_follows_the_project_convention() {
         );
         let truth = exact.to_f32(Encoding::F32C2).unwrap();
         let e = flow.to_f32(Encoding::F32C2).unwrap();
-        est += defnet::flow::end_point_error(&e, &truth, None).unwrap();
-        zero += defnet::flow::end_point_error(&vec![0.0; truth.len()], &truth, None).unwrap();
+        est += defnet_flow::end_point_error(&e, &truth, None).unwrap();
+        zero += defnet_flow::end_point_error(&vec![0.0; truth.len()], &truth, None).unwrap();
         n += 1;
     }
     let (est, zero) = (est / n as f64, zero / n as f64);

@@ -4,14 +4,14 @@
 mod common;
 
 use common::{defnet, repo, rosbag_tool};
-use defnet::bag::{BagReader, BagWriter, MessageFilter};
-use defnet::model::scale::{fit_ground, GroundFitOptions};
-use defnet::pipeline::params::{NodeParams, OutputResolution, ScaleParam};
-use defnet::replay::compare::{compare, Tolerance};
-use defnet::replay::{replay, ReplayOptions};
+use defnet_bag::{BagReader, BagWriter, MessageFilter};
+use defnet_model::scale::{fit_ground, GroundFitOptions};
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::RosMessage;
+use defnet_node::pipeline::params::{NodeParams, OutputResolution, ScaleParam};
+use defnet_node::replay::compare::{compare, Tolerance};
+use defnet_node::replay::{replay, ReplayOptions};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -355,8 +355,7 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     };
     replay(&bag, &p, &opts).unwrap();
     let (fx, fy, cx, cy) = camera.intrinsics();
-    let want =
-        defnet::model::preprocess::rescale_intrinsics([fx, fy, cx, cy], (200, 96), (128, 64));
+    let want = defnet_model::preprocess::rescale_intrinsics([fx, fy, cx, cy], (200, 96), (128, 64));
     for i in info_of(&out_model, "/defnet/depth/k5/camera_info") {
         assert_eq!((i.width, i.height), (128, 64));
         let (gx, gy, gcx, gcy) = i.intrinsics();
@@ -475,7 +474,7 @@ fn params_files_are_validated() {
         let p = NodeParams::from_file(&repo().join("launch-configs").join(f)).unwrap();
         assert_eq!(
             p.discovery.range,
-            defnet::pipeline::params::DiscoveryRange::Localhost,
+            defnet_node::pipeline::params::DiscoveryRange::Localhost,
             "{f}"
         );
     }
@@ -501,18 +500,18 @@ fn params_files_are_validated() {
     .unwrap();
     assert_eq!(
         dotted.flow.builtin().map(|o| o.preset),
-        Some(defnet::flow::Preset::Fast)
+        Some(defnet_flow::Preset::Fast)
     );
     assert!(live.flow.builtin().is_some());
     // RELIABLE outputs by default (every subscriber matches) and point clouds in the live
     // config; point clouds are opt-in otherwise.
     assert_eq!(
         NodeParams::default().qos.output,
-        defnet::pipeline::params::QosParam::Reliable
+        defnet_node::pipeline::params::QosParam::Reliable
     );
     assert_eq!(
         live.qos.output,
-        defnet::pipeline::params::QosParam::Reliable
+        defnet_node::pipeline::params::QosParam::Reliable
     );
     assert!(live.points.enabled && !NodeParams::default().points.enabled);
 }

@@ -6,7 +6,7 @@
 mod common;
 
 use common::{defnet, repo};
-use defnet::bag::{BagError, BagReader, MessageFilter, ReaderLimits};
+use defnet_bag::{BagError, BagReader, MessageFilter, ReaderLimits};
 use std::io::Read;
 use std::path::Path;
 
@@ -261,7 +261,7 @@ fn rgb(w: u32, h: u32, stamp_ns: i64) -> defnet_msgs::sensor_msgs::Image {
 
 #[test]
 fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
-    use defnet::bag::{BagWriter, QosProfile};
+    use defnet_bag::{BagWriter, QosProfile};
     use defnet_msgs::image::Encoding;
     use defnet_msgs::sensor_msgs::IMAGE;
     let dir = tempfile::tempdir().unwrap();
@@ -322,15 +322,15 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
         w.write(other, 1000, &make(1000)).unwrap();
         w.finish().unwrap();
         let out = dir.path().join(format!("sheet{i}.png"));
-        let r = std::panic::catch_unwind(|| defnet::viz::contact_sheet(&bag, &out, 4));
+        let r = std::panic::catch_unwind(|| defnet_model::viz::contact_sheet(&bag, &out, 4));
         let r = r.unwrap_or_else(|_| panic!("contact sheet panicked on a bad {topic}"));
         let e = r.expect_err(topic);
         assert!(format!("{e:#}").contains(topic), "{e:#}");
     }
     // The colour maps take short buffers without panicking (missing pixels are black).
-    let d = defnet::viz::depth_image(&[5.0; 3], 8, 4, 2.0, 80.0);
+    let d = defnet_model::viz::depth_image(&[5.0; 3], 8, 4, 2.0, 80.0);
     assert_eq!(d.get_pixel(7, 3).0, [0, 0, 0]);
-    let f = defnet::viz::flow_image(&[1.0; 5], Some(&[1]), 8, 4, 1.0);
+    let f = defnet_model::viz::flow_image(&[1.0; 5], Some(&[1]), 8, 4, 1.0);
     assert_eq!(f.get_pixel(0, 0).0, [96, 96, 96]);
     assert_eq!(f.get_pixel(7, 3).0, [0, 0, 0]);
 }
@@ -339,13 +339,13 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
 // Extreme stamps through the front end.
 
 mod stamps {
-    use defnet::pipeline::diagnostics::Diagnostics;
-    use defnet::pipeline::frontend::{Frontend, FrontendOptions, MAX_DT_NS};
-    use defnet::pipeline::outputs::target_stamp_ns;
     use defnet_msgs::builtin_interfaces::Time;
     use defnet_msgs::image::Encoding;
     use defnet_msgs::sensor_msgs::{CameraInfo, Image};
     use defnet_msgs::std_msgs::Header;
+    use defnet_node::pipeline::diagnostics::Diagnostics;
+    use defnet_node::pipeline::frontend::{Frontend, FrontendOptions, MAX_DT_NS};
+    use defnet_node::pipeline::outputs::target_stamp_ns;
     use proptest::prelude::*;
     use std::time::Instant;
 
@@ -416,7 +416,7 @@ mod stamps {
                 gap_reset_factor: 1.0,
                 max_image: (64, 64, 1 << 20),
                 // Built-in flow: the stamps also drive its restarts (flow messages are ignored).
-                builtin_flow: builtin.then(defnet::flow::DisOptions::default),
+                builtin_flow: builtin.then(defnet_flow::DisOptions::default),
                 keep_estimated_flow: builtin,
             })
             .unwrap();
@@ -448,9 +448,7 @@ mod stamps {
 
 mod fuzz {
     use super::common::repo;
-    use defnet::bag::{
-        BagInfo, BagReader, BagWriter, BagWriterOptions, Compression, MessageFilter,
-    };
+    use defnet_bag::{BagInfo, BagReader, BagWriter, BagWriterOptions, Compression, MessageFilter};
     use defnet_msgs::RosMessage;
     use std::panic::{catch_unwind, AssertUnwindSafe};
     use std::path::{Path, PathBuf};
@@ -733,7 +731,7 @@ fn regressions(kind: &str) -> Vec<std::path::PathBuf> {
 
 #[test]
 fn fuzz_the_bag_reader_and_bag_info_on_mutated_bags() {
-    use defnet::bag::Compression;
+    use defnet_bag::Compression;
     let dir = tempfile::tempdir().unwrap();
     let mut seeds = Vec::new();
     for (name, c) in [
@@ -786,7 +784,7 @@ fn fuzz_the_bag_reader_and_bag_info_on_mutated_bags() {
 
 #[test]
 fn fuzz_params_parsing() {
-    use defnet::pipeline::params::{NodeParams, ScaleParam};
+    use defnet_node::pipeline::params::{NodeParams, ScaleParam};
     let mut seeds: Vec<String> = ["live", "replay", "ci"]
         .iter()
         .map(|n| std::fs::read_to_string(repo().join(format!("launch-configs/{n}.yaml"))).unwrap())
@@ -868,7 +866,7 @@ fn print_peak_rss(when: &str) {
 
 #[test]
 fn messages_held_for_ordering_stay_within_the_chunk_budget() {
-    use defnet::bag::{BagWriter, BagWriterOptions, QosProfile};
+    use defnet_bag::{BagWriter, BagWriterOptions, QosProfile};
     // 100 messages of 10 KB, all logged at the same time: no chunk start ever passes them,
     // so before they were all held until the end of the file.
     let dir = tempfile::tempdir().unwrap();

@@ -3,17 +3,17 @@
 
 mod common;
 
-use common::{defnet, rosbag_tool};
-use defnet::bag::{BagMessage, BagReader, MessageFilter};
-use defnet::synth::ego::EgoDrive;
-use defnet::synth::geometry::Shape;
-use defnet::synth::render::{Camera, HitKind, RenderedFrame, Scene};
-use defnet::synth::world::{Material, Part, World};
-use defnet::synth::{build_scene, dataset, write_dataset, write_sequence, SynthParams};
-use defnet::topics;
+use common::{read_all, rosbag_tool};
+use defnet_bag::BagMessage;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
 use defnet_msgs::tf2_msgs::TFMessage;
+use defnet_msgs::topics;
+use defnet_synth::ego::EgoDrive;
+use defnet_synth::geometry::Shape;
+use defnet_synth::render::{Camera, HitKind, RenderedFrame, Scene};
+use defnet_synth::world::{Material, Part, World};
+use defnet_synth::{build_scene, dataset, write_dataset, write_sequence, SynthParams};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 const SMALL: SynthParams = SynthParams {
@@ -21,7 +21,7 @@ const SMALL: SynthParams = SynthParams {
     height: 96,
     fps: 10.0,
     frames: 40,
-    camera_height: 1.65,
+    camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
     stops: true,
 };
 
@@ -196,14 +196,6 @@ fn depth_of_a_known_wall_and_ground_is_exact() {
     assert!(wall_px > 0 && ground_px > 0 && wall_px + ground_px == frame.hits.len());
 }
 
-fn read_all(path: &std::path::Path) -> Vec<BagMessage> {
-    BagReader::open(path)
-        .unwrap()
-        .messages(MessageFilter::all())
-        .collect::<Result<Vec<_>, _>>()
-        .unwrap()
-}
-
 #[test]
 fn bag_ground_truth_is_consistent_in_ros_conventions() {
     // Only what a user of the bag sees: CameraInfo K (ROS pixel centres), /tf T_world_camera,
@@ -317,7 +309,7 @@ fn dataset_has_manifest_splits_and_rosbags_reads_it() {
         ..SMALL
     };
     let manifest = write_dataset(&params, 42, 3, dir.path(), || {}).unwrap();
-    let on_disk: defnet::synth::Manifest =
+    let on_disk: defnet_synth::Manifest =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap())
             .unwrap();
     assert_eq!(on_disk, manifest);
@@ -350,43 +342,4 @@ fn dataset_has_manifest_splits_and_rosbags_reads_it() {
         (test - 0.1).abs() < 0.02 && (val - 0.1).abs() < 0.02,
         "{test} {val}"
     );
-}
-
-#[test]
-fn synth_and_contact_sheet_commands() {
-    let dir = tempfile::tempdir().unwrap();
-    let bag = dir.path().join("drive");
-    let out = defnet()
-        .args([
-            "synth", "--width", "64", "--height", "32", "--frames", "5", "--seed", "3", "--out",
-        ])
-        .arg(&bag)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let info = defnet().args(["bag", "info"]).arg(&bag).output().unwrap();
-    let text = String::from_utf8(info.stdout).unwrap();
-    assert!(
-        text.contains("Topic: /camera/flow_occlusion | Type: sensor_msgs/msg/Image | Count: 5"),
-        "{text}"
-    );
-    let png = dir.path().join("sheet.png");
-    let out = defnet()
-        .args(["bag", "contact-sheet"])
-        .arg(&bag)
-        .args(["--frames", "3", "--out"])
-        .arg(&png)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let sheet = image::open(&png).unwrap();
-    assert_eq!((sheet.width(), sheet.height()), (64 * 3, 32 * 3));
 }

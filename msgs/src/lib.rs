@@ -17,6 +17,7 @@ pub mod ipc;
 pub mod planning;
 pub mod points;
 pub mod schema;
+pub mod topics;
 
 pub mod builtin_interfaces;
 pub mod defnet_msgs;

@@ -24,6 +24,11 @@ pub enum PlanningError {
     Corridor(Corridor),
 }
 
+/// Height of the camera above the road, metres: the bundled and generated drives'
+/// (`defnet synth`), and so the default of every parameter that needs it (the corridor, the
+/// node's `camera_height_m` scale, learned-pose evaluation).
+pub const DEFAULT_CAMERA_HEIGHT_M: f64 = 1.65;
+
 /// The volume ahead of the vehicle that must stay clear.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Corridor {
@@ -45,7 +50,7 @@ impl Default for Corridor {
     fn default() -> Self {
         Corridor {
             width_m: 2.0,
-            camera_height_m: 1.65,
+            camera_height_m: DEFAULT_CAMERA_HEIGHT_M,
             min_height_m: 0.3,
             max_height_m: 2.5,
             max_range_m: 80.0,

@@ -1,11 +1,13 @@
-//! `defnet`: the command line. Thin: every subcommand calls into the library.
+//! `defnet`: the command line. Thin: it parses flags, calls the library crates
+//! (`defnet-bag`, `defnet-synth`, `defnet-flow`, `defnet-model`, `defnet-node`) and prints
+//! what they return.
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
-use defnet::bag::BagInfo;
-use defnet::synth::{self, SynthParams};
-use std::collections::BTreeMap;
-use std::path::PathBuf;
+use defnet_bag::BagInfo;
+use defnet_node::pipeline::params::{shipped, NodeParams};
+use defnet_synth::SynthParams;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(
@@ -101,7 +103,7 @@ enum BenchCommand {
             value_delimiter = ',',
             default_value = "ultrafast,fast,medium"
         )]
-        presets: Vec<defnet::flow::Preset>,
+        presets: Vec<defnet_flow::Preset>,
         /// Working widths to try (0: the image's own width).
         #[arg(long, value_delimiter = ',', default_value = "0,128")]
         working_widths: Vec<u32>,
@@ -126,7 +128,7 @@ enum BenchCommand {
     Model {
         /// Presets to measure (each at every size).
         #[arg(long, value_enum, value_delimiter = ',', default_value = "tiny")]
-        presets: Vec<defnet::model::config::Preset>,
+        presets: Vec<defnet_model::config::Preset>,
         /// Input sizes, HxW.
         #[arg(long, value_delimiter = ',', default_value = "64x128,128x256,256x512")]
         sizes: Vec<String>,
@@ -138,63 +140,36 @@ enum BenchCommand {
         #[arg(long)]
         threads: Option<i32>,
         #[arg(long, value_enum, default_value = "f32")]
-        precision: defnet::model::forecaster::Precision,
+        precision: defnet_model::forecaster::Precision,
     },
 }
 
-fn bench_model(
-    presets: &[defnet::model::config::Preset],
-    sizes: &[String],
-    horizons: &[usize],
-    iters: usize,
-    threads: Option<i32>,
-    precision: defnet::model::forecaster::Precision,
-) -> Result<()> {
-    if let Some(t) = threads {
-        tch::set_num_threads(t);
+/// `WxH` or `HxW` pairs (`order` names which) as (first, second).
+fn parse_sizes(sizes: &[String], order: &str) -> Result<Vec<(i64, i64)>> {
+    sizes
+        .iter()
+        .map(|s| {
+            let (a, b) = s
+                .split_once('x')
+                .with_context(|| format!("sizes are {order}, got {s}"))?;
+            Ok((a.parse()?, b.parse()?))
+        })
+        .collect()
+}
+
+/// The params file at `path`, or the shipped one compiled in.
+fn load_params(path: Option<&Path>, shipped: &str) -> Result<NodeParams> {
+    match path {
+        Some(p) => NodeParams::from_file(p),
+        None => NodeParams::from_yaml(shipped).context("the built-in params"),
     }
-    let mut devices = vec![tch::Device::Cpu];
-    if tch::Cuda::is_available() {
-        devices.push(tch::Device::Cuda(0));
-    }
-    println!("| preset | device | precision | threads | input | horizons | streaming ms/frame | recompute ms/frame | speedup |");
-    println!("|---|---|---|---|---|---|---|---|---|");
-    for device in devices {
-        for (&preset, size) in presets
-            .iter()
-            .flat_map(|p| sizes.iter().map(move |s| (p, s)))
-        {
-            let (h, w) = size.split_once('x').context("sizes are HxW")?;
-            let (h, w): (i64, i64) = (h.parse()?, w.parse()?);
-            let p = if device.is_cuda() || precision != defnet::model::forecaster::Precision::F16 {
-                precision
-            } else {
-                defnet::model::forecaster::Precision::F32
-            };
-            let b = defnet::bench::bench_model(preset, h, w, horizons, device, p, iters)?;
-            println!(
-                "| {} | {} | {} | {} | {}x{} | {:?} | {:.1} | {:.1} | {:.2}x |",
-                b.preset,
-                b.device,
-                b.precision,
-                b.threads,
-                b.height,
-                b.width,
-                b.horizons,
-                b.streaming_ms,
-                b.recompute_ms,
-                b.speedup()
-            );
-        }
-    }
-    Ok(())
 }
 
 #[derive(Args)]
 struct NodeArgs {
-    /// ROS 2 params file.
-    #[arg(long, default_value = "launch-configs/live.yaml")]
-    params: PathBuf,
+    /// ROS 2 params file (default: the shipped launch-configs/live.yaml, built in).
+    #[arg(long)]
+    params: Option<PathBuf>,
     /// Record every input and output to this bag (finalised on SIGINT/SIGTERM).
     #[arg(long)]
     record: Option<PathBuf>,
@@ -207,16 +182,14 @@ struct NodeArgs {
 }
 
 fn node(args: NodeArgs) -> Result<()> {
-    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    let params = load_params(args.params.as_deref(), shipped::LIVE)?;
     if args.print_params {
-        let body = serde_yaml_ng::to_value(&params)?;
-        let doc = serde_json::json!({ params.node_name.clone(): { "ros__parameters": body } });
-        print!("{}", serde_yaml_ng::to_string(&doc)?);
+        print!("{}", params.to_params_yaml()?);
         return Ok(());
     }
-    defnet::ros::node::run(
+    defnet_node::ros::node::run(
         params,
-        defnet::ros::node::RunOptions {
+        defnet_node::ros::node::RunOptions {
             record: args.record,
             duration: args.duration.map(std::time::Duration::from_secs_f64),
         },
@@ -227,18 +200,19 @@ fn node(args: NodeArgs) -> Result<()> {
 struct ProbeArgs {
     /// Transport to listen on.
     #[arg(long, value_enum, default_value = "ipc")]
-    source: defnet::probe::Source,
+    source: defnet_node::probe::Source,
     /// Horizon, frames.
     #[arg(long, default_value_t = 5)]
     k: usize,
-    /// The node's params file (topic names, QoS, discovery, iceoryx2 settings).
-    #[arg(long, default_value = "launch-configs/live.yaml")]
-    params: PathBuf,
+    /// The node's params file (topic names, QoS, discovery, iceoryx2 settings; default: the
+    /// shipped live.yaml).
+    #[arg(long)]
+    params: Option<PathBuf>,
     /// Corridor width, metres.
     #[arg(long, default_value_t = 2.0)]
     corridor_width: f64,
     /// Camera height above the ground, metres.
-    #[arg(long, default_value_t = 1.65)]
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M)]
     camera_height: f64,
     /// Stop after this many forecasts.
     #[arg(long)]
@@ -252,14 +226,14 @@ struct ProbeArgs {
 }
 
 fn probe(args: ProbeArgs) -> Result<()> {
-    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    let params = load_params(args.params.as_deref(), shipped::LIVE)?;
     let corridor = defnet_msgs::planning::Corridor {
         width_m: args.corridor_width,
         camera_height_m: args.camera_height,
         ..Default::default()
     };
     let json = args.json;
-    let n = defnet::probe::probe(
+    let n = defnet_node::probe::probe(
         args.source,
         args.k,
         &params,
@@ -285,14 +259,14 @@ struct FlowArgs {
     /// Output bag (`.mcap` file or a folder).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value = defnet::topics::IMAGE)]
+    #[arg(long, default_value = defnet_msgs::topics::IMAGE)]
     image_topic: String,
     /// Written with the flow; the input's own topic of this name is replaced.
-    #[arg(long, default_value = defnet::topics::FLOW)]
+    #[arg(long, default_value = defnet_msgs::topics::FLOW)]
     flow_topic: String,
     /// DIS preset (default: the node's `flow.preset`).
     #[arg(long, value_enum)]
-    preset: Option<defnet::flow::Preset>,
+    preset: Option<defnet_flow::Preset>,
     /// Shrink wider images to this before DIS, pixels; 0: the image's size (default: the
     /// node's `flow.working_width`).
     #[arg(long)]
@@ -303,17 +277,17 @@ struct FlowArgs {
 }
 
 fn flow(a: FlowArgs) -> Result<()> {
-    let d = defnet::pipeline::params::FlowParams::default();
-    let o = defnet::flow::bag::RewriteOptions {
+    let d = defnet_flow::DisOptions::NODE;
+    let o = defnet_flow::bag::RewriteOptions {
         image_topic: a.image_topic,
         flow_topic: a.flow_topic,
-        dis: defnet::flow::DisOptions {
+        dis: defnet_flow::DisOptions {
             preset: a.preset.unwrap_or(d.preset),
             working_width: a.working_width.unwrap_or(d.working_width),
         },
         max_gap_ns: (a.max_gap_s * 1e9) as i64,
     };
-    let s = defnet::flow::bag::rewrite_with_flow(&a.bag, &a.out, &o)?;
+    let s = defnet_flow::bag::rewrite_with_flow(&a.bag, &a.out, &o)?;
     println!(
         "{} images: {} flow fields written to {} ({} without a predecessor, {} unreadable); {} messages copied, {} flow messages replaced",
         s.images, s.flows, a.out.display(), s.restarts, s.unreadable, s.copied, s.replaced
@@ -325,9 +299,10 @@ fn flow(a: FlowArgs) -> Result<()> {
 struct PlayArgs {
     /// Bag (folder or .mcap).
     bag: PathBuf,
-    /// ROS 2 params file: discovery range, domain and the input QoS the node subscribes with.
-    #[arg(long, default_value = "launch-configs/live.yaml")]
-    params: PathBuf,
+    /// ROS 2 params file: discovery range, domain and the input QoS the node subscribes with
+    /// (default: the shipped live.yaml).
+    #[arg(long)]
+    params: Option<PathBuf>,
     /// Multiple of the recorded rate.
     #[arg(long, default_value_t = 1.0)]
     rate: f64,
@@ -347,14 +322,14 @@ struct PlayArgs {
 }
 
 fn play(args: PlayArgs) -> Result<()> {
-    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    let params = load_params(args.params.as_deref(), shipped::LIVE)?;
     anyhow::ensure!(
         args.wait.is_finite() && args.wait >= 0.0,
         "--wait must be >= 0 seconds"
     );
-    let summary = defnet::ros::play::play(
+    let summary = defnet_node::ros::play::play(
         &params,
-        &defnet::ros::play::PlayOptions {
+        &defnet_node::ros::play::PlayOptions {
             bag: args.bag,
             rate: args.rate,
             clock_hz: args.clock,
@@ -371,9 +346,9 @@ fn play(args: PlayArgs) -> Result<()> {
 struct ReplayArgs {
     /// Input bag (folder or .mcap) with image, flow and camera_info topics.
     bag: PathBuf,
-    /// ROS 2 params file of the node.
-    #[arg(long, default_value = "launch-configs/replay.yaml")]
-    params: PathBuf,
+    /// ROS 2 params file of the node (default: the shipped replay.yaml).
+    #[arg(long)]
+    params: Option<PathBuf>,
     /// Output bag: the input topics plus forecasts and diagnostics.
     #[arg(long)]
     out: PathBuf,
@@ -387,10 +362,10 @@ struct ReplayArgs {
     #[arg(long)]
     compare: Option<PathBuf>,
     /// Absolute tolerance of --compare, metres.
-    #[arg(long, default_value_t = defnet::replay::compare::Tolerance::default().abs)]
+    #[arg(long, default_value_t = defnet_node::replay::compare::Tolerance::default().abs)]
     tolerance: f64,
     /// Relative tolerance of --compare.
-    #[arg(long, default_value_t = defnet::replay::compare::Tolerance::default().rel)]
+    #[arg(long, default_value_t = defnet_node::replay::compare::Tolerance::default().rel)]
     rel_tolerance: f64,
     /// Write the summary (and comparison) as JSON here.
     #[arg(long)]
@@ -398,12 +373,16 @@ struct ReplayArgs {
 }
 
 fn replay(args: ReplayArgs) -> Result<bool> {
-    use defnet::replay::{compare, replay, ReplayOptions};
-    let params = defnet::pipeline::params::NodeParams::from_file(&args.params)?;
+    use defnet_node::replay::{compare::Tolerance, replay_and_compare, ReplayOptions};
+    let params = load_params(args.params.as_deref(), shipped::REPLAY)?;
     if let Some(r) = args.rate {
         anyhow::ensure!(r > 0.0, "--rate must be > 0");
     }
-    let summary = replay(
+    let tol = Tolerance {
+        abs: args.tolerance,
+        rel: args.rel_tolerance,
+    };
+    let checked = replay_and_compare(
         &args.bag,
         &params,
         &ReplayOptions {
@@ -411,30 +390,14 @@ fn replay(args: ReplayArgs) -> Result<bool> {
             rate: args.rate,
             outputs_only: args.outputs_only,
         },
+        args.compare.as_deref().map(|g| (g, tol)),
     )?;
-    print!("{}", summary.text());
-    let mut ok = true;
-    let mut comparison = None;
-    if let Some(expected) = &args.compare {
-        let tol = compare::Tolerance {
-            abs: args.tolerance,
-            rel: args.rel_tolerance,
-        };
-        let prefixes = [
-            params.topics.depth_prefix.as_str(),
-            params.topics.forecast_prefix.as_str(),
-        ];
-        let c = compare::compare(&args.out, expected, &prefixes, tol)?;
-        print!("{}", c.text());
-        ok = c.ok();
-        comparison = Some(c);
-    }
+    print!("{}", checked.text());
     if let Some(path) = &args.json {
-        let v = serde_json::json!({"summary": summary, "comparison": comparison});
-        std::fs::write(path, serde_json::to_string_pretty(&v)?)
+        std::fs::write(path, serde_json::to_string_pretty(&checked)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(ok)
+    Ok(checked.ok())
 }
 
 #[derive(Args)]
@@ -442,9 +405,10 @@ struct EvalArgs {
     /// Dataset folder (with manifest.json: its test split), a folder of bags, or one bag.
     #[arg(long)]
     data: PathBuf,
-    /// Folder with oracle.safetensors and defnet_k*.safetensors (default: the shipped models/).
-    #[arg(long, default_value = "models")]
-    weights: PathBuf,
+    /// Folder with oracle.safetensors and defnet_k*.safetensors (default: the built-in
+    /// weights, the shipped models/).
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Also write the table as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -452,7 +416,7 @@ struct EvalArgs {
     #[arg(long)]
     viz: Option<PathBuf>,
     /// Camera height, metres: the metric scale of learned-pose models.
-    #[arg(long, default_value_t = defnet::model::eval::SYNTH_CAMERA_HEIGHT)]
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M)]
     camera_height: f64,
     /// Which split of a dataset with a manifest: choose settings on `val`, read `test` once.
     #[arg(long, default_value = "test")]
@@ -460,44 +424,29 @@ struct EvalArgs {
     /// Flow input: `exact` (the bags' flow topic) or `builtin` (DIS on their images, the
     /// node's `flow.*` defaults).
     #[arg(long, value_enum, default_value = "topic")]
-    flow: defnet::flow::FlowSource,
+    flow: defnet_flow::FlowSource,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let oracle = args.weights.join("oracle.safetensors");
-    let mut forecasters: Vec<PathBuf> = std::fs::read_dir(&args.weights)
-        .with_context(|| format!("reading {}", args.weights.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            name.starts_with("defnet_k") && name.ends_with(".safetensors")
-        })
-        .collect();
-    forecasters.sort();
-    let ev = defnet::model::eval::evaluate(
+    use defnet_model::weights::WeightSet;
+    let weights = args.weights.map_or(WeightSet::Builtin, WeightSet::Folder);
+    let ev = defnet_model::eval::evaluate(
         &args.data,
-        &oracle,
-        &forecasters,
+        &weights.oracle(),
+        &weights.forecasters()?,
         args.viz.as_deref(),
         args.camera_height,
         &args.split,
         args.flow,
     )?;
-    let table = &ev.table;
     println!(
         "{} {} forecasts from {}",
         ev.images,
         args.split,
         args.data.display()
     );
-    print!("{}", defnet::model::eval::markdown(table));
-    print!("{}", defnet::model::eval::scene_markdown(&ev.scenes));
-    print!("{}", defnet::model::eval::planner_markdown(&ev.planner));
-    print!("{}", defnet::model::eval::breakdown_markdown(&ev.breakdown));
-    if let Some(p) = defnet::model::eval::pose_check(&args.data, &oracle)? {
+    print!("{}", ev.markdown());
+    if let Some(p) = defnet_model::eval::pose_check(&args.data, &weights.oracle())? {
         println!(
             "\nLearned pose net against /tf on {} test frame pairs: translation direction cos {:.3}, \
              scale |t| / |t_tf| {:.3} (median; spread {:.2})",
@@ -505,29 +454,10 @@ fn eval(args: EvalArgs) -> Result<()> {
         );
     }
     if let Some(path) = args.json {
-        let scenes: BTreeMap<String, &BTreeMap<String, f64>> = ev
-            .scenes
-            .iter()
-            .map(|((s, k, m), v)| (format!("{s}/{k}/{m}"), v))
-            .collect();
-        std::fs::write(
-            &path,
-            serde_json::to_string_pretty(&serde_json::json!({
-                "table": table,
-                "scenes": scenes,
-                "planner": ev.planner.iter().map(|((k, m), p)| (format!("{k}/{m}"), p)).collect::<BTreeMap<_, _>>(),
-            }))?,
-        )?;
+        std::fs::write(&path, serde_json::to_string_pretty(&ev.to_json())?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum TrainStage {
-    /// The Oracle, then every horizon (side by side, one thread each).
-    All,
-    Oracle,
-    Forecast,
 }
 
 #[derive(Args)]
@@ -539,12 +469,12 @@ struct TrainArgs {
     #[arg(long, default_value = "models")]
     out: PathBuf,
     #[arg(long, value_enum, default_value = "tiny")]
-    preset: defnet::model::config::Preset,
+    preset: defnet_model::config::Preset,
     /// Forecast horizons in frames.
     #[arg(long, value_delimiter = ',', default_value = "5,10")]
     horizons: Vec<usize>,
     #[arg(long, value_enum, default_value = "all")]
-    stage: TrainStage,
+    stage: defnet_model::train::Stages,
     /// Oracle weights for the forecast stage (default: OUT/oracle.safetensors).
     #[arg(long)]
     oracle: Option<PathBuf>,
@@ -579,12 +509,12 @@ struct TrainArgs {
     flow_noise: f64,
     /// Forecast stage: weight of the distillation term, L1 between the forecast's disparity
     /// logit and the frozen Oracle's on the real frame t+k (0 turns it off).
-    #[arg(long, default_value_t = defnet::model::train::DEFAULT_DISTILL)]
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_DISTILL)]
     distill: f64,
     /// Oracle stage: ego-motion from the bags' /tf (metric depth) or the learned pose net
     /// (default: odometry when every training bag has /tf poses, learned otherwise).
     #[arg(long, value_enum)]
-    pose_source: Option<defnet::model::train::PoseSource>,
+    pose_source: Option<defnet_model::train::PoseSource>,
     /// Oracle stage with learned poses: leave out the PCAB (the paper's ablation).
     #[arg(long)]
     no_pcab: bool,
@@ -599,11 +529,11 @@ struct TrainArgs {
     no_pose_flow: bool,
     /// Oracle stage with learned poses: the factor on the pose net's translation output
     /// (monodepth2: 0.01).
-    #[arg(long, default_value_t = defnet::model::train::DEFAULT_POSE_TRANSLATION_SCALE)]
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_POSE_TRANSLATION_SCALE)]
     pose_translation_scale: f64,
     /// Weight of the flow-consistency term (the static-scene flow of the predicted depth and
     /// ego-motion against the input flow; 0 turns it off).
-    #[arg(long, default_value_t = defnet::model::train::DEFAULT_FLOW_CONSISTENCY)]
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_FLOW_CONSISTENCY)]
     flow_consistency: f64,
     /// The flow-consistency term on every pixel, not only where the photometric automask
     /// keeps it.
@@ -615,11 +545,11 @@ struct TrainArgs {
     flow_parallax_px: f64,
     /// Weight of the prior that pulls the mean disparity logit towards that of 10 m (keeps
     /// the sigmoid out of saturation early on; 0 turns it off).
-    #[arg(long, default_value_t = defnet::model::train::DEFAULT_PRIOR_WEIGHT)]
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_PRIOR_WEIGHT)]
     prior_weight: f64,
     /// Forecast stage: weight of Eq. 2 as a dense loss (forecast features against the frozen
     /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
-    #[arg(long, default_value_t = defnet::model::train::DEFAULT_FEATURE_LOSS)]
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_FEATURE_LOSS)]
     feature_loss: f64,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
@@ -627,7 +557,7 @@ struct TrainArgs {
     /// Flow input (and flow-consistency target): `exact` (the bags' flow topic) or `builtin`
     /// (DIS on their images with the node's `flow.*` defaults), as the node will see it.
     #[arg(long, value_enum, default_value = "topic")]
-    flow: defnet::flow::FlowSource,
+    flow: defnet_flow::FlowSource,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -637,33 +567,8 @@ struct TrainArgs {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
-    use defnet::model::losses::LossWeights;
-    use defnet::model::train::{self as tr, Stage, TrainOptions};
-    // The forecast stage takes the pose source of its Oracle.
-    let trains_oracle = args.stage != TrainStage::Forecast;
-    let pose_source = match args.pose_source {
-        Some(p) => {
-            if !trains_oracle {
-                tracing::warn!("--pose-source is ignored: the forecast stage takes the Oracle's");
-            }
-            p
-        }
-        None if !trains_oracle => tr::PoseSource::default(),
-        None => {
-            let bags = defnet::model::data::dataset_bags(&args.data, "train")?;
-            let mut all = !bags.is_empty();
-            for b in &bags {
-                all &= defnet::model::data::bag_has_poses(b)?;
-            }
-            let p = if all {
-                tr::PoseSource::Odometry
-            } else {
-                tr::PoseSource::Learned
-            };
-            tracing::info!(pose_source = ?p, "pose source from the training bags' /tf");
-            p
-        }
-    };
+    use defnet_model::losses::LossWeights;
+    use defnet_model::train::{self as tr, Stage, TrainOptions};
     let options = |stage: Stage| {
         let mut o = TrainOptions::new(stage);
         o.steps = args.steps;
@@ -682,6 +587,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_parallax_px = args.flow_parallax_px;
         o.prior_weight = args.prior_weight;
         if o.stage != Stage::Oracle {
+            o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;
             o.feature_loss = args.feature_loss;
         } else {
@@ -690,7 +596,6 @@ fn train(args: TrainArgs) -> Result<()> {
             o.pose_translation_scale = args.pose_translation_scale;
         }
         o.preset = args.preset;
-        o.pose_source = pose_source;
         o.pcab = !args.no_pcab;
         o.resume = args.resume;
         if args.paper_weights {
@@ -698,6 +603,7 @@ fn train(args: TrainArgs) -> Result<()> {
         }
         o
     };
+    let multi = indicatif::MultiProgress::new();
     let bar = |name: &str| {
         let b = indicatif::ProgressBar::new(0);
         b.set_style(
@@ -706,64 +612,28 @@ fn train(args: TrainArgs) -> Result<()> {
             ))
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-        b
+        multi.add(b)
     };
-    let multi = indicatif::MultiProgress::new();
-    let oracle_path = args
-        .oracle
-        .clone()
-        .unwrap_or_else(|| args.out.join("oracle.safetensors"));
-    if matches!(args.stage, TrainStage::All | TrainStage::Oracle) {
-        tch::set_num_threads(args.threads.unwrap_or(2));
-        let c = tr::train(
-            &args.data,
-            &args.out,
-            "oracle",
-            &options(Stage::Oracle),
-            &multi.add(bar("oracle")),
-        )?;
+    let plan = tr::TrainPlan {
+        data: args.data.clone(),
+        out: args.out.clone(),
+        stages: args.stage,
+        horizons: args.horizons.clone(),
+        oracle: args.oracle.clone(),
+        pose_source: args.pose_source,
+        threads: args.threads,
+        suffix: args.suffix.clone(),
+    };
+    for t in tr::train_plan(&plan, &options, &bar)? {
+        let c = &t.checkpoint;
         tracing::info!(
+            job = t.name,
             steps = c.step,
             seconds = format!("{:.0}", c.seconds),
             samples_per_s = format!("{:.1}", c.samples_per_second),
             loss = c.last_loss,
-            "oracle trained"
+            "trained"
         );
-    }
-    if matches!(args.stage, TrainStage::All | TrainStage::Forecast) {
-        // One thread per job: two single-threaded jobs use 2 cores better than one job with two.
-        tch::set_num_threads(args.threads.unwrap_or(1));
-        std::thread::scope(|scope| -> Result<()> {
-            let jobs: Vec<_> = args
-                .horizons
-                .iter()
-                .map(|&k| {
-                    let name = format!("defnet_k{k}{}", args.suffix);
-                    let mut o = options(Stage::Forecast {
-                        k,
-                        oracle: oracle_path.clone(),
-                    });
-                    o.steps = args.forecast_steps.unwrap_or(args.steps);
-                    let b = multi.add(bar(&name));
-                    let (data, out) = (args.data.clone(), args.out.clone());
-                    scope.spawn(move || tr::train(&data, &out, &name, &o, &b).map(|c| (name, c)))
-                })
-                .collect();
-            for j in jobs {
-                let (name, c) = j
-                    .join()
-                    .map_err(|_| anyhow::anyhow!("training thread panicked"))??;
-                tracing::info!(
-                    job = name,
-                    steps = c.step,
-                    seconds = format!("{:.0}", c.seconds),
-                    samples_per_s = format!("{:.1}", c.samples_per_second),
-                    loss = c.last_loss,
-                    "forecaster trained"
-                );
-            }
-            Ok(())
-        })?;
     }
     Ok(())
 }
@@ -807,7 +677,7 @@ struct SynthArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Camera height above the road, metres.
-    #[arg(long, default_value_t = 1.65)]
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M)]
     camera_height: f64,
     /// Drive without stops.
     #[arg(long)]
@@ -827,14 +697,7 @@ fn synth(args: SynthArgs) -> Result<()> {
         camera_height: args.camera_height,
         stops: !args.no_stops,
     };
-    anyhow::ensure!(
-        params.width >= 16 && params.height >= 16,
-        "image must be at least 16x16"
-    );
-    anyhow::ensure!(
-        params.fps > 0.0 && params.frames > 0,
-        "--fps and --frames must be positive"
-    );
+    params.validate()?;
     let bar = indicatif::ProgressBar::new(params.frames as u64 * args.sequences as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} eta {eta}")
@@ -842,9 +705,9 @@ fn synth(args: SynthArgs) -> Result<()> {
     );
     let started = std::time::Instant::now();
     if args.sequences <= 1 {
-        let w = synth::write_sequence(
+        let w = defnet_synth::write_sequence(
             &params,
-            synth::dataset::sequence_seed(args.seed, 0),
+            defnet_synth::dataset::sequence_seed(args.seed, 0),
             &args.out,
             || bar.inc(1),
         )?;
@@ -860,7 +723,7 @@ fn synth(args: SynthArgs) -> Result<()> {
             "sequence written"
         );
     } else {
-        let m = synth::dataset::write_dataset_split(
+        let m = defnet_synth::dataset::write_dataset_split(
             &params,
             args.seed,
             args.sequences,
@@ -894,7 +757,7 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Info => println!("{}", defnet::torch_info::TorchInfo::probe()),
+        Command::Info => println!("{}", defnet_model::torch_info::TorchInfo::probe()),
         Command::Bag {
             command: BagCommand::Info { bag },
         } => {
@@ -905,7 +768,7 @@ fn main() -> Result<()> {
         Command::Bag {
             command: BagCommand::ContactSheet { bag, out, frames },
         } => {
-            defnet::viz::contact_sheet(&bag, &out, frames)?;
+            defnet_model::viz::contact_sheet(&bag, &out, frames)?;
             tracing::info!(png = %out.display(), "contact sheet written");
         }
         Command::Synth(args) => synth(args)?,
@@ -920,16 +783,7 @@ fn main() -> Result<()> {
                 std::process::exit(1);
             }
         }
-        Command::PlotLoss { log, out } => {
-            let text = std::fs::read_to_string(&log)
-                .with_context(|| format!("reading {}", log.display()))?;
-            let losses: Vec<f64> = text
-                .lines()
-                .filter_map(|l| serde_json::from_str::<defnet::model::train::LogLine>(l).ok())
-                .map(|l| l.loss)
-                .collect();
-            defnet::viz::loss_curve(&losses, 50, &out)?;
-        }
+        Command::PlotLoss { log, out } => defnet_model::viz::plot_loss_log(&log, &out)?,
         Command::Bench {
             command:
                 BenchCommand::Node {
@@ -948,16 +802,18 @@ fn main() -> Result<()> {
                 Some([lo, hi]) if *lo > 0.0 && hi >= lo => Some((*lo, *hi)),
                 Some(other) => anyhow::bail!("--peak LO,HI needs 0 < LO <= HI, got {other:?}"),
             };
-            let report = defnet::bench::node::bench_node(&defnet::bench::node::NodeBenchOptions {
-                bag,
-                params,
-                rates,
-                frames,
-                k,
-                peak,
-                iterations,
-            })?;
-            println!("{}", defnet::bench::node::markdown(&report));
+            let report = defnet_node::bench::node::bench_node(
+                &defnet_node::bench::node::NodeBenchOptions {
+                    bag,
+                    params,
+                    rates,
+                    frames,
+                    k,
+                    peak,
+                    iterations,
+                },
+            )?;
+            println!("{}", defnet_node::bench::node::markdown(&report));
             if let Some(j) = json {
                 std::fs::write(&j, serde_json::to_string_pretty(&report)?)?;
             }
@@ -976,34 +832,33 @@ fn main() -> Result<()> {
                     json,
                 },
         } => {
-            let sizes = sizes
-                .iter()
-                .map(|s| {
-                    let (w, h) = s.split_once('x').context("sizes are WxH")?;
-                    Ok((w.parse()?, h.parse()?))
-                })
+            let sizes = parse_sizes(&sizes, "WxH")?
+                .into_iter()
+                .map(|(w, h)| Ok((u32::try_from(w)?, u32::try_from(h)?)))
                 .collect::<Result<Vec<(u32, u32)>>>()?;
             let configs = presets
                 .iter()
                 .flat_map(|&preset| {
                     working_widths
                         .iter()
-                        .map(move |&working_width| defnet::flow::DisOptions {
+                        .map(move |&working_width| defnet_flow::DisOptions {
                             preset,
                             working_width,
                         })
                 })
                 .collect();
-            let rows = defnet::bench::flow::bench_flow(&defnet::bench::flow::FlowBenchOptions {
-                sizes,
-                configs,
-                scenes,
-                pairs,
-                seed,
-                split,
-                dump,
-            })?;
-            println!("{}", defnet::bench::flow::markdown(&rows));
+            let rows = defnet_node::bench::flow::bench_flow(
+                &defnet_node::bench::flow::FlowBenchOptions {
+                    sizes,
+                    configs,
+                    scenes,
+                    pairs,
+                    seed,
+                    split,
+                    dump,
+                },
+            )?;
+            println!("{}", defnet_node::bench::flow::markdown(&rows));
             if let Some(j) = json {
                 std::fs::write(&j, serde_json::to_string_pretty(&rows)?)?;
             }
@@ -1018,7 +873,17 @@ fn main() -> Result<()> {
                     threads,
                     precision,
                 },
-        } => bench_model(&presets, &sizes, &horizons, iters, threads, precision)?,
+        } => {
+            let rows = defnet_node::bench::model::bench_models(
+                &presets,
+                &parse_sizes(&sizes, "HxW")?,
+                &horizons,
+                iters,
+                threads,
+                precision,
+            )?;
+            print!("{}", defnet_node::bench::model::markdown(&rows));
+        }
     }
     Ok(())
 }

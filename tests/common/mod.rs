@@ -4,9 +4,13 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-/// Root of the repository.
+/// Root of the repository (the workspace's folder, above every crate's).
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .find(|d| d.join("Cargo.lock").exists())
+        .expect("the workspace root holds Cargo.lock")
+        .to_path_buf()
 }
 
 /// The project's Python (installed by `.ci/setup`); the test tools are independent
@@ -38,9 +42,21 @@ pub fn rosbag_tool(args: &[&str]) -> serde_json::Value {
     serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("bad report {stdout}: {e}"))
 }
 
-/// The `defnet` binary built for this test run.
+/// The `defnet` binary built for this test run (only the `defnet` package's tests have it).
 pub fn defnet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_defnet"))
+    match option_env!("CARGO_BIN_EXE_defnet") {
+        Some(bin) => Command::new(bin),
+        None => panic!("only the defnet package's tests have the binary"),
+    }
+}
+
+/// Every message of a bag, in log-time order; panics on any error.
+pub fn read_all(path: &std::path::Path) -> Vec<defnet_bag::BagMessage> {
+    defnet_bag::BagReader::open(path)
+        .unwrap()
+        .messages(defnet_bag::MessageFilter::all())
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap()
 }
 
 /// Runs `cmd` to completion and fails the test with its stderr unless it succeeded.
@@ -135,7 +151,7 @@ pub fn cyclone_uri() -> String {
 /// Copies `bag` to `out` without the messages of `drop` (e.g. a camera-only recording made
 /// from a bag with flow), every other message byte for byte.
 pub fn copy_without(bag: &std::path::Path, out: &std::path::Path, drop: &[&str]) {
-    use defnet::bag::{BagReader, BagWriter, MessageFilter};
+    use defnet_bag::{BagReader, BagWriter, MessageFilter};
     let r = BagReader::open(bag).unwrap();
     let mut w = BagWriter::create(out).unwrap();
     let mut ids = std::collections::HashMap::new();

@@ -1,0 +1,123 @@
+//! One config struct for shapes, widths and horizons, saved beside the weights.
+
+use serde::{Deserialize, Serialize};
+
+/// Network presets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Narrow encoders for 2 CPU cores, 64x128 input.
+    Tiny,
+    /// The paper's: ResNeXt-50 (32x4d) RGB encoder, 512x1024 input (needs a GPU to train).
+    Paper,
+}
+
+/// Everything that fixes the networks' shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub preset: Preset,
+    /// Input size, pixels.
+    pub height: i64,
+    pub width: i64,
+    /// Channels of the RGB encoder's levels (level l at 1/2^(l+1) resolution).
+    pub rgb_channels: Vec<i64>,
+    /// Residual blocks (two 3x3 convs and a skip, as ResNet's basic block) after each level's
+    /// strided conv in the tiny preset's RGB encoder. Files from before it existed had none.
+    #[serde(default)]
+    pub encoder_blocks: usize,
+    /// Channels of the flow encoder's levels.
+    pub flow_channels: Vec<i64>,
+    /// Hidden channels of the recurrent forecasting cells per level.
+    pub hidden_channels: Vec<i64>,
+    /// Channels of the depth decoder per level.
+    pub decoder_channels: Vec<i64>,
+    /// Past frames in a window and the stride between them (frames t-9, t-6, t-3, t).
+    pub window: usize,
+    pub stride: usize,
+    /// Horizon k in frames (0 for the after-the-fact Oracle).
+    pub horizon: usize,
+    /// Depth range of the disparity mapping, metres.
+    pub min_depth: f64,
+    pub max_depth: f64,
+    /// Local correlation radius of the flow decoder, feature pixels.
+    pub correlation_radius: i64,
+    /// Warp-then-refine in the RGB forecasting block: per level, coarse to fine, a
+    /// displacement field (initialised to zero, so the start is still Copy-Last) predicted
+    /// from the recurrent state moves frame t's features before the projection. Files from
+    /// before it existed had none.
+    #[serde(default)]
+    pub warp_refine: bool,
+    /// Metric depth at or beyond this is published as +inf (REP 118: nothing within range),
+    /// metres: at 64x128 and driving speeds, parallax beyond it is below a pixel over the
+    /// window, so the depth net cannot tell such a surface from the sky.
+    #[serde(default = "default_far_depth")]
+    pub far_depth: f64,
+}
+
+/// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
+pub const DEFAULT_FAR_DEPTH: f64 = 80.0;
+
+fn default_far_depth() -> f64 {
+    DEFAULT_FAR_DEPTH
+}
+
+impl ModelConfig {
+    pub fn tiny(horizon: usize) -> Self {
+        ModelConfig {
+            preset: Preset::Tiny,
+            height: 64,
+            width: 128,
+            rgb_channels: vec![16, 32, 48, 64],
+            encoder_blocks: 2,
+            flow_channels: vec![8, 12, 16, 24],
+            hidden_channels: vec![16, 24, 32, 48],
+            decoder_channels: vec![16, 24, 32, 48],
+            window: 4,
+            stride: 3,
+            horizon,
+            min_depth: 0.1,
+            max_depth: 100.0,
+            correlation_radius: 1,
+            warp_refine: true,
+            far_depth: DEFAULT_FAR_DEPTH,
+        }
+    }
+
+    /// The paper preset: ResNeXt-50 (32x4d) at 512x1024, five pyramid levels. Widths past
+    /// the encoder are our choice (the paper's appendix is missing): a LiteFlowNet-like flow
+    /// pyramid and monodepth2's decoder widths.
+    pub fn paper(horizon: usize) -> Self {
+        ModelConfig {
+            preset: Preset::Paper,
+            height: 512,
+            width: 1024,
+            rgb_channels: super::resnext::CHANNELS.to_vec(),
+            encoder_blocks: 0,
+            flow_channels: vec![16, 32, 64, 96, 128],
+            hidden_channels: vec![32, 64, 96, 128, 128],
+            decoder_channels: vec![16, 32, 64, 128, 256],
+            window: 4,
+            stride: 3,
+            horizon,
+            min_depth: 0.1,
+            max_depth: 100.0,
+            correlation_radius: 3,
+            warp_refine: true,
+            far_depth: DEFAULT_FAR_DEPTH,
+        }
+    }
+
+    /// The preset's config for `horizon`.
+    pub fn of(preset: Preset, horizon: usize) -> Self {
+        match preset {
+            Preset::Tiny => Self::tiny(horizon),
+            Preset::Paper => Self::paper(horizon),
+        }
+    }
+
+    /// Frames spanned by the window: (window - 1) * stride + 1.
+    pub fn span(&self) -> usize {
+        (self.window - 1) * self.stride + 1
+    }
+}

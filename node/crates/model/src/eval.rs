@@ -1,0 +1,1068 @@
+//! Evaluation as the paper does it: the seven standard metrics on the test split at each
+//! horizon, against Oracle, Copy-Last and a constant-velocity-warp baseline, with per-image
+//! median scaling and, separately, in metric scale (raw output of odometry-trained models).
+
+use super::config::ModelConfig;
+use super::data::{
+    dataset_bags, load_sequence, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
+};
+use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, DeFNet, Oracle};
+use super::preprocess::rescale_intrinsics;
+use super::scale::camera_height_scale;
+use super::train::{load_checkpoint, load_oracle, PoseSource};
+use crate::weights::WeightFile;
+use anyhow::Result;
+use nalgebra::{Isometry3, Point3, Vector3};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+use tch::{nn, Tensor};
+
+/// Depth is evaluated up to this distance, metres (the KITTI convention).
+pub const MAX_EVAL_DEPTH: f32 = 80.0;
+const MIN_EVAL_DEPTH: f32 = 1e-3;
+
+/// The standard depth metrics, monodepth2's names.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub a1: f64,
+    pub a2: f64,
+    pub a3: f64,
+    pub abs_rel: f64,
+    pub sq_rel: f64,
+    pub rmse: f64,
+    pub rmse_log: f64,
+}
+
+impl Metrics {
+    /// Metrics of one image over pixels with valid ground truth; `None` if there are none.
+    pub fn of(gt: &[f32], pred: &[f32]) -> Option<Metrics> {
+        let mut m = Metrics::default();
+        let mut n = 0.0;
+        for (&g, &p) in gt.iter().zip(pred) {
+            // +inf (REP 118: nothing within range) counts as the cap; NaN (unknown) is left out.
+            if !(g.is_finite() && g > MIN_EVAL_DEPTH && g < MAX_EVAL_DEPTH) || p.is_nan() {
+                continue;
+            }
+            let (g, p) = (g as f64, (p.clamp(MIN_EVAL_DEPTH, MAX_EVAL_DEPTH)) as f64);
+            let thresh = (g / p).max(p / g);
+            m.a1 += f64::from(thresh < 1.25);
+            m.a2 += f64::from(thresh < 1.25 * 1.25);
+            m.a3 += f64::from(thresh < 1.25 * 1.25 * 1.25);
+            m.abs_rel += (g - p).abs() / g;
+            m.sq_rel += (g - p).powi(2) / g;
+            m.rmse += (g - p).powi(2);
+            m.rmse_log += (g.ln() - p.ln()).powi(2);
+            n += 1.0;
+        }
+        if n == 0.0 {
+            return None;
+        }
+        Some(Metrics {
+            a1: m.a1 / n,
+            a2: m.a2 / n,
+            a3: m.a3 / n,
+            abs_rel: m.abs_rel / n,
+            sq_rel: m.sq_rel / n,
+            rmse: (m.rmse / n).sqrt(),
+            rmse_log: (m.rmse_log / n).sqrt(),
+        })
+    }
+}
+
+/// Per-image mean of metrics.
+#[derive(Debug, Clone, Default)]
+pub struct Mean {
+    sum: Metrics,
+    n: usize,
+}
+
+impl Mean {
+    /// Images added.
+    pub fn count(&self) -> usize {
+        self.n
+    }
+
+    pub fn add(&mut self, m: Metrics) {
+        self.merge(&Mean { sum: m, n: 1 });
+    }
+
+    /// Adds every image of `other`.
+    pub fn merge(&mut self, other: &Mean) {
+        let (s, o) = (&mut self.sum, &other.sum);
+        s.a1 += o.a1;
+        s.a2 += o.a2;
+        s.a3 += o.a3;
+        s.abs_rel += o.abs_rel;
+        s.sq_rel += o.sq_rel;
+        s.rmse += o.rmse;
+        s.rmse_log += o.rmse_log;
+        self.n += other.n;
+    }
+
+    pub fn get(&self) -> Metrics {
+        let n = self.n.max(1) as f64;
+        let s = &self.sum;
+        Metrics {
+            a1: s.a1 / n,
+            a2: s.a2 / n,
+            a3: s.a3 / n,
+            abs_rel: s.abs_rel / n,
+            sq_rel: s.sq_rel / n,
+            rmse: s.rmse / n,
+            rmse_log: s.rmse_log / n,
+        }
+    }
+}
+
+fn median(mut v: Vec<f32>) -> f32 {
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
+/// Prediction scaled so that its median over valid pixels matches the ground truth's.
+pub fn median_scaled(gt: &[f32], pred: &[f32]) -> Vec<f32> {
+    let valid = |g: f32| g.is_finite() && g > MIN_EVAL_DEPTH && g < MAX_EVAL_DEPTH;
+    let g: Vec<f32> = gt.iter().copied().filter(|&g| valid(g)).collect();
+    let p: Vec<f32> = gt
+        .iter()
+        .zip(pred)
+        .filter(|(g, _)| valid(**g))
+        .map(|(_, p)| *p)
+        .collect();
+    let ratio = median(g) / median(p);
+    pred.iter().map(|p| p * ratio).collect()
+}
+
+/// `pred` (at the ground truth's size) scaled so its fitted ground plane lies
+/// `camera_height` below the camera; unchanged when no ground plane is found.
+fn camera_height_scaled(seq: &Sequence, pred: &[f32], camera_height: f64) -> Vec<f32> {
+    let Some(intr) = source_intrinsics(seq) else {
+        return pred.to_vec();
+    };
+    let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+    match camera_height_scale(pred, w, h, intr, camera_height) {
+        Some(f) => pred.iter().map(|p| p * f as f32).collect(),
+        None => pred.to_vec(),
+    }
+}
+
+/// Upsamples a model-resolution depth (1 x 1 x h x w) to the ground truth's size.
+pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
+    let d = depth
+        .upsample_bilinear2d([size.1 as i64, size.0 as i64], false, None, None)
+        .contiguous()
+        .view([-1]);
+    Vec::<f32>::try_from(&d).unwrap_or_default()
+}
+
+/// Intrinsics (fx, fy, cx, cy) of `seq` at the ground truth's size.
+fn source_intrinsics(seq: &Sequence) -> Option<[f64; 4]> {
+    let k = Vec::<f32>::try_from(&seq.k.contiguous().view([-1])).ok()?;
+    if k.len() != 9 {
+        return None;
+    }
+    let (mw, mh) = (
+        seq.frames[0].image.size()[2] as u32,
+        seq.frames[0].image.size()[1] as u32,
+    );
+    Some(rescale_intrinsics(
+        [k[0] as f64, k[4] as f64, k[2] as f64, k[5] as f64],
+        (mw, mh),
+        seq.source_size,
+    ))
+}
+
+/// `depth` (h x w, metres, row-major) of a camera seen from a camera moved by `motion`
+/// (`T_new_old`, mapping old camera points into the new camera): each pixel with a finite
+/// depth is forward-splatted to the 2 x 2 pixels around where it lands, z-buffered (the
+/// nearest wins; corners with a bilinear weight under 0.05 are skipped); pixels nothing lands on keep `depth` (disocclusions, entering content).
+/// Non-finite depth (sky, REP 118's +inf) is not splatted, so it cannot cover a surface.
+pub fn forward_warp_depth(
+    depth: &[f32],
+    h: usize,
+    w: usize,
+    [fx, fy, cx, cy]: [f64; 4],
+    motion: &nalgebra::Isometry3<f64>,
+) -> Vec<f32> {
+    let mut out = vec![f32::INFINITY; h * w];
+    let mut hit = vec![false; h * w];
+    for v in 0..h {
+        for u in 0..w {
+            let d = depth[v * w + u] as f64;
+            if !(d.is_finite() && d > 0.0) {
+                continue;
+            }
+            let p = Point3::new((u as f64 - cx) / fx * d, (v as f64 - cy) / fy * d, d);
+            let q = motion * p;
+            if q.z <= 1e-3 {
+                continue;
+            }
+            let (x, y) = (fx * q.x / q.z + cx, fy * q.y / q.z + cy);
+            let (x0, y0) = (x.floor(), y.floor());
+            for (xi, yi) in [
+                (x0, y0),
+                (x0 + 1.0, y0),
+                (x0, y0 + 1.0),
+                (x0 + 1.0, y0 + 1.0),
+            ] {
+                // The bilinear footprint: a corner the point barely touches is left alone,
+                // so the identity motion splats every pixel onto itself only.
+                let weight = (1.0 - (x - xi).abs()) * (1.0 - (y - yi).abs());
+                if weight > 0.05 && xi >= 0.0 && yi >= 0.0 && (xi as usize) < w && (yi as usize) < h
+                {
+                    let i = yi as usize * w + xi as usize;
+                    hit[i] = true;
+                    out[i] = out[i].min(q.z as f32);
+                }
+            }
+        }
+    }
+    out.iter()
+        .zip(depth)
+        .zip(&hit)
+        .map(|((&o, &d), &hit)| if hit { o } else { d })
+        .collect()
+}
+
+/// The ego-motion of the last frame step extrapolated `k` steps (constant velocity):
+/// `T_{t+k, t}`; `None` without odometry for frames t-1 and t.
+pub fn constant_velocity_motion(seq: &Sequence, t: usize, k: usize) -> Option<Isometry3<f64>> {
+    let step = seq.frames[t].pose?.inverse() * seq.frames[t - 1].pose?; // T_{t, t-1}
+    let mut motion = Isometry3::identity();
+    for _ in 0..k {
+        motion = step * motion;
+    }
+    Some(motion)
+}
+
+/// The true motion `T_{t+k, t}` from odometry.
+pub fn true_motion(seq: &Sequence, t: usize, k: usize) -> Option<Isometry3<f64>> {
+    Some(seq.frames[t + k].pose?.inverse() * seq.frames[t].pose?)
+}
+
+/// Depth of frame t (at the ground truth's size) forward-warped by the constant-velocity
+/// ego-motion. `None` without odometry for frames t-1 and t.
+pub fn constant_velocity_warp(
+    seq: &Sequence,
+    t: usize,
+    k: usize,
+    depth: &[f32],
+) -> Option<Vec<f32>> {
+    let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+    Some(forward_warp_depth(
+        depth,
+        h,
+        w,
+        source_intrinsics(seq)?,
+        &constant_velocity_motion(seq, t, k)?,
+    ))
+}
+
+/// A forecaster for one horizon, loaded from its weights.
+pub struct LoadedForecaster {
+    pub name: String,
+    pub k: usize,
+    pub net: DeFNet,
+    _vs: nn::VarStore,
+}
+
+/// Loads `NAME.safetensors` + `NAME.json` of a DeFNet onto `device`.
+pub fn load_forecaster_on(
+    file: impl Into<WeightFile>,
+    device: tch::Device,
+) -> Result<(nn::VarStore, DeFNet, ModelConfig)> {
+    let file = file.into();
+    let c = file.checkpoint()?;
+    let mut vs = nn::VarStore::new(device);
+    let net = DeFNet::new(&vs.root(), &c.config, c.options.use_flow);
+    file.load_into(&mut vs)?;
+    vs.freeze();
+    Ok((vs, net, c.config))
+}
+
+/// Loads a DeFNet on the CPU, named after its file.
+pub fn load_forecaster(file: impl Into<WeightFile>) -> Result<(LoadedForecaster, ModelConfig)> {
+    let file = file.into();
+    let (vs, net, config) = load_forecaster_on(&file, tch::Device::Cpu)?;
+    let name = file.name.clone();
+    Ok((
+        LoadedForecaster {
+            name,
+            k: config.horizon,
+            net,
+            _vs: vs,
+        },
+        config,
+    ))
+}
+
+/// Mean metrics per scaling (`median`, `metric`), horizon (`k5`) and method.
+pub type Table = BTreeMap<String, BTreeMap<String, BTreeMap<String, Metrics>>>;
+
+/// AbsRel of each scene (bag name -> per-image mean in that scene) per (scaling, horizon,
+/// method).
+pub type SceneTable = BTreeMap<(String, String, String), BTreeMap<String, f64>>;
+
+/// What [`evaluate`] measured.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// Means over all images.
+    pub table: Table,
+    /// Per-scene AbsRel, for means and intervals over scenes.
+    pub scenes: SceneTable,
+    /// The planner's view per (horizon, method), metric scale.
+    pub planner: BTreeMap<(String, String), PlannerView>,
+    /// Forecast images evaluated.
+    pub images: usize,
+    /// Where the AbsRel comes from, per (horizon, method), metric scale (Oracle and DeFNet).
+    pub breakdown: BTreeMap<(String, String), ErrorBreakdown>,
+}
+
+impl Evaluation {
+    /// Every table as markdown: the metrics, the per-scene spread, the planner's view and
+    /// where the AbsRel comes from.
+    pub fn markdown(&self) -> String {
+        [
+            markdown(&self.table),
+            scene_markdown(&self.scenes),
+            planner_markdown(&self.planner),
+            breakdown_markdown(&self.breakdown),
+        ]
+        .concat()
+    }
+
+    /// The tables as JSON (per-scene keys `scene/k/method`, planner keys `k/method`).
+    pub fn to_json(&self) -> serde_json::Value {
+        let scenes: BTreeMap<String, &BTreeMap<String, f64>> = self
+            .scenes
+            .iter()
+            .map(|((s, k, m), v)| (format!("{s}/{k}/{m}"), v))
+            .collect();
+        let planner: BTreeMap<String, &PlannerView> = self
+            .planner
+            .iter()
+            .map(|((k, m), p)| (format!("{k}/{m}"), p))
+            .collect();
+        serde_json::json!({ "table": self.table, "scenes": scenes, "planner": planner })
+    }
+}
+
+/// Bounds of the true-depth bins of [`ErrorBreakdown`], metres.
+pub const BREAKDOWN_BINS: [f32; 5] = [0.0, 10.0, 20.0, 40.0, MAX_EVAL_DEPTH];
+
+/// Where a method's AbsRel comes from: per bin of true depth ([`BREAKDOWN_BINS`]) and for
+/// road against the rest (true point under 0.3 m above the ground at the default corridor's
+/// camera height), the pixels, their summed AbsRel and how much of it is under-estimation
+/// (nearer than true, what a planner brakes for). Shares are of all scored pixels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBreakdown {
+    /// Per depth bin, then road and not road: pixels, AbsRel sum, under-estimation's share of it.
+    pub pixels: [usize; 6],
+    pub abs_rel: [f64; 6],
+    pub under: [f64; 6],
+}
+
+impl ErrorBreakdown {
+    /// Adds one image (`gt`, `pred` at `size`, intrinsics `intr` of that size, metres).
+    pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
+        let c = defnet_msgs::planning::Corridor::default();
+        let w = size.0 as usize;
+        for (i, (&g, &p)) in gt.iter().zip(pred).enumerate() {
+            if !(g.is_finite() && g > MIN_EVAL_DEPTH && g < MAX_EVAL_DEPTH) || p.is_nan() {
+                continue;
+            }
+            let p = p.clamp(MIN_EVAL_DEPTH, MAX_EVAL_DEPTH);
+            let e = ((g - p).abs() / g) as f64;
+            let under = if p < g { e } else { 0.0 };
+            let bin = BREAKDOWN_BINS
+                .windows(2)
+                .position(|b| g >= b[0] && g < b[1])
+                .unwrap_or(3);
+            let ry = ((i / w) as f64 - intr[3]) / intr[1];
+            let road = c.camera_height_m - ry * f64::from(g) < c.min_height_m;
+            for j in [bin, if road { 4 } else { 5 }] {
+                self.pixels[j] += 1;
+                self.abs_rel[j] += e;
+                self.under[j] += under;
+            }
+        }
+    }
+}
+
+/// Markdown of the error breakdowns.
+pub fn breakdown_markdown(b: &BTreeMap<(String, String), ErrorBreakdown>) -> String {
+    let mut s = String::from(
+        "\n**Where the AbsRel comes from** (metric; per true-depth bin and road / not road: share of pixels, mean AbsRel, share of the total AbsRel, of it under-estimated)\n\n| horizon | method | 0-10 m | 10-20 m | 20-40 m | 40-80 m | road | not road |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for ((k, method), e) in b {
+        let n: usize = e.pixels[..4].iter().sum();
+        let total: f64 = e.abs_rel[..4].iter().sum();
+        s += &format!("| {k} | {method} |");
+        for j in 0..6 {
+            s += &format!(
+                " {:.2} / {:.3} / {:.2} / {:.2} |",
+                e.pixels[j] as f64 / n.max(1) as f64,
+                e.abs_rel[j] / e.pixels[j].max(1) as f64,
+                e.abs_rel[j] / total.max(1e-12),
+                e.under[j] / e.abs_rel[j].max(1e-12),
+            );
+        }
+        s += "\n";
+    }
+    s
+}
+
+/// How often the nearest obstacle in the corridor ahead (`planning::nearest_obstacle` with
+/// the default 2 m corridor) of a forecast agrees with the same function on the true depth
+/// at the target time. A clear corridor counts as an obstacle at the corridor's range.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlannerView {
+    /// Forecasts compared.
+    pub forecasts: usize,
+    /// Within 15 % of the true distance.
+    pub within_15: usize,
+    /// Phantoms: nearer than half the true distance (a planner would brake for nothing).
+    pub phantoms: usize,
+    /// Pixels of true sky (+inf), and those published as a surface nearer than 80 m.
+    pub sky_pixels: usize,
+    pub sky_as_surface: usize,
+    /// Pixels of real surfaces nearer than 80 m, and those published as +inf.
+    pub surface_pixels: usize,
+    pub surface_as_sky: usize,
+}
+
+impl PlannerView {
+    /// Compares one forecast `pred` with the true depth `gt` (both at `size`, intrinsics
+    /// `intr` of that size, metres).
+    pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
+        let c = defnet_msgs::planning::Corridor::default();
+        let (w, h) = (size.0 as usize, size.1 as usize);
+        let dist = |d: &[f32]| {
+            defnet_msgs::planning::nearest_obstacle(d, w, h, intr, &c)
+                .map(|o| o.unwrap_or(c.max_range_m))
+        };
+        // Sizes and intrinsics come from the bag's own camera_info: an error here is a bag
+        // that evaluation should not score.
+        let (Ok(t), Ok(p)) = (dist(gt), dist(pred)) else {
+            return;
+        };
+        self.forecasts += 1;
+        self.within_15 += usize::from((p - t).abs() <= 0.15 * t);
+        self.phantoms += usize::from(p < 0.5 * t);
+        for (&g, &d) in gt.iter().zip(pred) {
+            if g == f32::INFINITY {
+                self.sky_pixels += 1;
+                self.sky_as_surface += usize::from(d < MAX_EVAL_DEPTH);
+            } else if g.is_finite() && g < MAX_EVAL_DEPTH {
+                self.surface_pixels += 1;
+                self.surface_as_sky += usize::from(d == f32::INFINITY);
+            }
+        }
+    }
+
+    /// Fraction of forecasts within 15 %.
+    pub fn within_fraction(&self) -> f64 {
+        self.within_15 as f64 / self.forecasts.max(1) as f64
+    }
+}
+
+/// Markdown of the planner's view.
+pub fn planner_markdown(planner: &BTreeMap<(String, String), PlannerView>) -> String {
+    let mut s = String::from(
+        "\n**Planner's view** (nearest obstacle in the 2 m corridor, metric scale, against the \
+         same on the true depth at the target time; sky: true +inf pixels published nearer \
+         than 80 m, and surfaces nearer than 80 m published as +inf)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | surface as sky |\n|---|---|---|---|---|---|---|\n",
+    );
+    for ((k, method), p) in planner {
+        s += &format!(
+            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.4} |\n",
+            p.forecasts,
+            p.within_fraction(),
+            p.phantoms,
+            p.sky_as_surface as f64 / p.sky_pixels.max(1) as f64,
+            p.surface_as_sky as f64 / p.surface_pixels.max(1) as f64,
+        );
+    }
+    s
+}
+
+/// Mean and 95 % percentile-bootstrap interval over scenes (`resamples` draws with a fixed
+/// seed, so the interval is reproducible): `(mean, low, high)`; `None` without values.
+pub fn bootstrap_mean(values: &[f64], resamples: usize, seed: u64) -> Option<(f64, f64, f64)> {
+    use rand::{RngExt, SeedableRng};
+    if values.is_empty() {
+        return None;
+    }
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut draws: Vec<f64> = (0..resamples.max(1))
+        .map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64)
+        .collect();
+    draws.sort_by(f64::total_cmp);
+    let at = |q: f64| draws[((draws.len() - 1) as f64 * q).round() as usize];
+    Some((mean, at(0.025), at(0.975)))
+}
+
+/// Per-scene differences `a - b` over the scenes both have (paired).
+pub fn paired_differences(a: &BTreeMap<String, f64>, b: &BTreeMap<String, f64>) -> Vec<f64> {
+    a.iter()
+        .filter_map(|(scene, x)| b.get(scene).map(|y| x - y))
+        .collect()
+}
+
+/// Markdown of the scene-level view: per scaling and horizon, each method's AbsRel as a mean
+/// over scenes with its 95 % bootstrap interval, and for forecasts the paired Copy-Last minus
+/// method difference with its interval (positive: the method is better).
+pub fn scene_markdown(scenes: &SceneTable) -> String {
+    let mut s = String::new();
+    type Scenes<'a> = Vec<(&'a String, &'a BTreeMap<String, f64>)>;
+    let mut groups: BTreeMap<(String, String), Scenes> = BTreeMap::new();
+    for ((scale, k, method), v) in scenes {
+        groups
+            .entry((scale.clone(), k.clone()))
+            .or_default()
+            .push((method, v));
+    }
+    for ((scale, k), methods) in groups {
+        let n = methods.iter().map(|(_, v)| v.len()).max().unwrap_or(0);
+        s += &format!(
+            "\n**{k}, {scale} scaling, over {n} scenes** (AbsRel mean [95 % bootstrap interval])\n\n| method | AbsRel | Copy-Last - method |\n|---|---|---|\n"
+        );
+        let copy = methods
+            .iter()
+            .find(|(m, _)| m.as_str() == "copy_last")
+            .map(|x| x.1);
+        for (method, v) in &methods {
+            let vals: Vec<f64> = v.values().copied().collect();
+            let Some((m, lo, hi)) = bootstrap_mean(&vals, 2000, 0) else {
+                continue;
+            };
+            let diff = match copy {
+                Some(c)
+                    if !["copy_last", "oracle"].contains(&method.as_str())
+                        && !method.starts_with("ref_") =>
+                {
+                    bootstrap_mean(&paired_differences(c, v), 2000, 0)
+                        .map(|(d, l, h)| format!("{d:+.3} [{l:+.3}, {h:+.3}]"))
+                        .unwrap_or_default()
+                }
+                _ => String::new(),
+            };
+            s += &format!("| {method} | {m:.3} [{lo:.3}, {hi:.3}] | {diff} |\n");
+        }
+    }
+    s
+}
+
+/// Evaluates `forecasters` (and the baselines) on the test split of `data`.
+pub fn evaluate(
+    data: &Path,
+    oracle_path: &WeightFile,
+    forecasters: &[WeightFile],
+    viz: Option<&Path>,
+    camera_height: f64,
+    split: &str,
+    flow: defnet_flow::FlowSource,
+) -> Result<Evaluation> {
+    let (_ovs, oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
+    // Learned-pose models give depth up to scale: their metric rows use the camera height.
+    let learned = load_checkpoint(oracle_path)?.options.pose_source == PoseSource::Learned;
+    let nets: Vec<LoadedForecaster> = forecasters
+        .iter()
+        .map(|p| load_forecaster(p).map(|x| x.0))
+        .collect::<Result<_>>()?;
+    let bags = dataset_bags(data, split)?;
+    anyhow::ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
+    let mut means: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
+    let mut images = 0;
+    let (h, w) = (cfg.height, cfg.width);
+    let mut per_scene: SceneTable = BTreeMap::new();
+    let mut planner: BTreeMap<(String, String), PlannerView> = BTreeMap::new();
+    let mut breakdown: BTreeMap<(String, String), ErrorBreakdown> = BTreeMap::new();
+    for bag in &bags {
+        let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, super::train::dis_of(flow))?;
+        let mut local: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
+        let n = seq.frames.len();
+        tch::no_grad(|| -> Result<()> {
+            // Each frame is encoded once; forecasts reuse the cached features.
+            let feats: Vec<Vec<Tensor>> = seq
+                .frames
+                .iter()
+                .map(|f| oracle.encoder.forward(&normalise(&f.image.unsqueeze(0))))
+                .collect();
+            let oracle_depth: Vec<Tensor> = feats
+                .iter()
+                .map(|f| logit_to_depth(&oracle.decoder.forward(f), cfg.min_depth, cfg.max_depth))
+                .collect();
+            // The Oracle on every frame with ground truth: the depth of the current frame,
+            // the bound on every forecast (`k0`).
+            for (t, d) in oracle_depth.iter().enumerate() {
+                let Some(gt) = seq.frames[t].depth_gt.as_ref() else {
+                    continue;
+                };
+                let pred = to_gt_size(d, seq.source_size);
+                if let Some(m) = Metrics::of(gt, &median_scaled(gt, &pred)) {
+                    local
+                        .entry(("median".into(), "k0".into(), "oracle".into()))
+                        .or_default()
+                        .add(m);
+                }
+                let mut metric = if learned {
+                    camera_height_scaled(&seq, &pred, camera_height)
+                } else {
+                    pred
+                };
+                far_to_infinity_slice(&mut metric, cfg.far_depth);
+                if let Some(m) = Metrics::of(gt, &metric) {
+                    local
+                        .entry(("metric".into(), "k0".into(), "oracle".into()))
+                        .or_default()
+                        .add(m);
+                }
+                if let Some(intr) = source_intrinsics(&seq) {
+                    planner
+                        .entry(("k0".into(), "oracle".into()))
+                        .or_default()
+                        .add(gt, &metric, seq.source_size, intr);
+                    breakdown
+                        .entry(("k0".into(), "oracle".into()))
+                        .or_default()
+                        .add(gt, &metric, seq.source_size, intr);
+                }
+            }
+            let horizons: std::collections::BTreeSet<usize> = nets.iter().map(|n| n.k).collect();
+            for &k in &horizons {
+                let hk = format!("k{k}");
+                let flows: BTreeMap<usize, Vec<Vec<Tensor>>> = nets
+                    .iter()
+                    .filter(|n| n.k == k)
+                    .enumerate()
+                    .map(|(i, net)| {
+                        (
+                            i,
+                            seq.frames
+                                .iter()
+                                .map(|f| net.net.encode_flow(&f.flow.unsqueeze(0)))
+                                .collect(),
+                        )
+                    })
+                    .collect();
+                for t in cfg.span() - 1..n.saturating_sub(k) {
+                    let Some(gt) = seq.frames[t + k].depth_gt.as_ref() else {
+                        continue;
+                    };
+                    let copy_last = to_gt_size(&oracle_depth[t], seq.source_size);
+                    let mut preds: Vec<(String, Vec<f32>)> = vec![
+                        ("copy_last".into(), copy_last),
+                        (
+                            "oracle".into(),
+                            to_gt_size(&oracle_depth[t + k], seq.source_size),
+                        ),
+                    ];
+                    // Drives without odometry have no constant-velocity baseline.
+                    if let Some(cv) = constant_velocity_warp(&seq, t, k, &preds[0].1) {
+                        preds.push(("cv_warp".into(), cv));
+                    }
+                    // Headroom: what perfect current depth would give (ground truth of t,
+                    // copied, and warped by constant velocity and by the true ego-motion).
+                    if let Some(gt_t) = seq.frames[t].depth_gt.as_ref() {
+                        preds.push(("ref_gt_copy_last".into(), gt_t.clone()));
+                        if let Some(cv) = constant_velocity_warp(&seq, t, k, gt_t) {
+                            preds.push(("ref_gt_cv_warp".into(), cv));
+                        }
+                        if let (Some(m), Some(intr)) =
+                            (true_motion(&seq, t, k), source_intrinsics(&seq))
+                        {
+                            let (sw, sh) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+                            preds.push((
+                                "ref_gt_true_warp".into(),
+                                forward_warp_depth(gt_t, sh, sw, intr, &m),
+                            ));
+                        }
+                    }
+                    let idx = window(&cfg, t);
+                    for (i, net) in nets.iter().filter(|n| n.k == k).enumerate() {
+                        let rgb: Vec<Vec<Tensor>> = idx
+                            .iter()
+                            .map(|&j| feats[j].iter().map(|x| x.shallow_clone()).collect())
+                            .collect();
+                        let fl: Vec<Vec<Tensor>> = idx
+                            .iter()
+                            .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
+                            .collect();
+                        let out = net.net.forward(&rgb, &fl, h, w);
+                        let depth = logit_to_depth(&out.logit, cfg.min_depth, cfg.max_depth);
+                        let label = if net.name == format!("defnet_k{k}") {
+                            "defnet".to_string()
+                        } else {
+                            net.name.replace(&format!("_k{k}"), "")
+                        };
+                        preds.push((label, to_gt_size(&depth, seq.source_size)));
+                    }
+                    if let Some(dir) = viz.filter(|_| t % 15 == 0) {
+                        write_strip(dir, &seq, t, k, gt, &preds)?;
+                    }
+                    for (method, pred) in &preds {
+                        if let Some(m) = Metrics::of(gt, &median_scaled(gt, pred)) {
+                            local
+                                .entry(("median".into(), hk.clone(), method.clone()))
+                                .or_default()
+                                .add(m);
+                        }
+                        let mut metric = if learned && !method.starts_with("ref_") {
+                            camera_height_scaled(&seq, pred, camera_height)
+                        } else {
+                            pred.clone()
+                        };
+                        // As published: beyond the range, +inf (the references are exact).
+                        if !method.starts_with("ref_") {
+                            far_to_infinity_slice(&mut metric, cfg.far_depth);
+                        }
+                        if let Some(m) = Metrics::of(gt, &metric) {
+                            local
+                                .entry(("metric".into(), hk.clone(), method.clone()))
+                                .or_default()
+                                .add(m);
+                        }
+                        if let Some(intr) = source_intrinsics(&seq) {
+                            planner
+                                .entry((hk.clone(), method.clone()))
+                                .or_default()
+                                .add(gt, &metric, seq.source_size, intr);
+                            if method == "defnet" || method == "copy_last" {
+                                breakdown
+                                    .entry((hk.clone(), method.clone()))
+                                    .or_default()
+                                    .add(gt, &metric, seq.source_size, intr);
+                            }
+                        }
+                    }
+                    images += 1;
+                }
+            }
+            Ok(())
+        })?;
+        for (key, m) in local {
+            per_scene
+                .entry(key.clone())
+                .or_default()
+                .insert(seq.name.clone(), m.get().abs_rel);
+            means.entry(key).or_default().merge(&m);
+        }
+    }
+    let mut table: Table = BTreeMap::new();
+    for ((scale, k, method), m) in means {
+        table
+            .entry(scale)
+            .or_default()
+            .entry(k)
+            .or_default()
+            .insert(method, m.get());
+    }
+    Ok(Evaluation {
+        table,
+        scenes: per_scene,
+        planner,
+        images,
+        breakdown,
+    })
+}
+
+/// How a learned pose net's frame-to-frame motion compares with the bags' /tf.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct PoseCheck {
+    /// Consecutive test frame pairs compared (the camera moved more than 5 cm).
+    pub pairs: usize,
+    /// Mean cosine between the predicted and the /tf translation direction (1: same).
+    pub direction_cos: f64,
+    /// Median of |t_pred| / |t_tf|: the learned scale (free: the depth has the same factor).
+    pub scale: f64,
+    /// Median spread of that ratio, |ratio / scale - 1|: 0 when the scale is consistent.
+    pub scale_spread: f64,
+}
+
+/// [`PoseCheck`] of the pose net saved with a learned-pose Oracle, on the test split of
+/// `data`; `None` for odometry-trained Oracles or test drives without /tf.
+pub fn pose_check(data: &Path, oracle_path: &WeightFile) -> Result<Option<PoseCheck>> {
+    use super::train::{load_pose_net, pair_flow};
+    let o = load_checkpoint(oracle_path)?;
+    if o.options.pose_source != PoseSource::Learned {
+        return Ok(None);
+    }
+    let net = load_pose_net(oracle_path, tch::Device::Cpu)?;
+    let (mut cos, mut ratios) = (Vec::new(), Vec::new());
+    for bag in dataset_bags(data, "test")? {
+        let seq = load_sequence(&bag, &o.config, DepthLabels::Never)?;
+        tch::no_grad(|| {
+            for t in 1..seq.frames.len() {
+                let Some(odo) = relative_pose(&seq, t - 1, t) else {
+                    continue;
+                };
+                let (src, tgt) = (
+                    seq.frames[t - 1].image.unsqueeze(0),
+                    seq.frames[t].image.unsqueeze(0),
+                );
+                let flow = pair_flow(&seq, t - 1, t).unsqueeze(0);
+                let pred = net.forward(&src, &tgt, Some(&flow)).squeeze_dim(0);
+                let tr = |m: &Tensor| {
+                    Vec::<f32>::try_from(&m.narrow(0, 0, 3).select(1, 3).contiguous())
+                        .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                        .unwrap_or_else(|_| Vector3::zeros())
+                };
+                let (tp, to) = (tr(&pred), tr(&odo));
+                if to.norm() > 0.05 && tp.norm() > 0.0 {
+                    cos.push(tp.dot(&to) / (tp.norm() * to.norm()));
+                    ratios.push((tp.norm() / to.norm()) as f32);
+                }
+            }
+        });
+    }
+    if cos.is_empty() {
+        return Ok(None);
+    }
+    let scale = median(ratios.clone()) as f64;
+    let spread = median(
+        ratios
+            .iter()
+            .map(|r| ((*r as f64 / scale) - 1.0).abs() as f32)
+            .collect(),
+    ) as f64;
+    Ok(Some(PoseCheck {
+        pairs: cos.len(),
+        direction_cos: cos.iter().sum::<f64>() / cos.len() as f64,
+        scale,
+        scale_spread: spread,
+    }))
+}
+
+/// PNG strip for a person: frame t | ground truth t+k | forecast | Copy-Last | forecast error
+/// (|pred - gt| / gt, black 0 to bright 0.5; median-scaled).
+fn write_strip(
+    dir: &Path,
+    seq: &Sequence,
+    t: usize,
+    k: usize,
+    gt: &[f32],
+    preds: &[(String, Vec<f32>)],
+) -> Result<()> {
+    use crate::viz::{colour_map_image, depth_image};
+    std::fs::create_dir_all(dir)?;
+    let (w, h) = seq.source_size;
+    let find = |name: &str| {
+        preds
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, p)| median_scaled(gt, p))
+    };
+    let (Some(forecast), Some(copy_last)) = (find("defnet"), find("copy_last")) else {
+        return Ok(());
+    };
+    let img = seq.frames[t].image.unsqueeze(0).upsample_bilinear2d(
+        [h as i64, w as i64],
+        false,
+        None,
+        None,
+    );
+    let rgb: Vec<u8> = Vec::<f32>::try_from(
+        &(img
+            .squeeze_dim(0)
+            .permute([1, 2, 0])
+            .contiguous()
+            .view([-1])
+            * 255.0),
+    )
+    .unwrap_or_default()
+    .iter()
+    .map(|v| v.clamp(0.0, 255.0) as u8)
+    .collect();
+    let error: Vec<f32> = gt
+        .iter()
+        .zip(&forecast)
+        .map(|(g, p)| {
+            if g.is_finite() && *g < MAX_EVAL_DEPTH {
+                ((p - g).abs() / g / 0.5).min(1.0)
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    let tiles = [
+        image::RgbImage::from_raw(w, h, rgb).unwrap_or_else(|| image::RgbImage::new(w, h)),
+        depth_image(gt, w, h, 2.0, MAX_EVAL_DEPTH),
+        depth_image(&forecast, w, h, 2.0, MAX_EVAL_DEPTH),
+        depth_image(&copy_last, w, h, 2.0, MAX_EVAL_DEPTH),
+        colour_map_image(&error, w, h),
+    ];
+    let mut strip = image::RgbImage::new(w * tiles.len() as u32, h);
+    for (i, tile) in tiles.iter().enumerate() {
+        for (x, y, p) in tile.enumerate_pixels() {
+            strip.put_pixel(i as u32 * w + x, y, *p);
+        }
+    }
+    strip.save(dir.join(format!("{}_t{t:03}_k{k}.png", seq.name)))?;
+    Ok(())
+}
+
+/// The table as Markdown, with the fraction of the Copy-Last -> Oracle AbsRel gap each
+/// forecaster closes.
+pub fn markdown(table: &Table) -> String {
+    let mut s = String::new();
+    for (scale, horizons) in table {
+        for (k, methods) in horizons {
+            s += &format!("\n**{k}, {scale} scaling**\n\n| method | AbsRel | SqRel | RMSE | RMSE log | d<1.25 | d<1.25^2 | d<1.25^3 | gap closed |\n|---|---|---|---|---|---|---|---|---|\n");
+            let (cl, or) = (
+                methods.get("copy_last").map(|m| m.abs_rel),
+                methods.get("oracle").map(|m| m.abs_rel),
+            );
+            for (name, m) in methods {
+                let gap = match (cl, or) {
+                    (Some(c), Some(o))
+                        if !["copy_last", "oracle"].contains(&name.as_str())
+                            && !name.starts_with("ref_")
+                            && (c - o).abs() > 1e-9 =>
+                    {
+                        format!("{:.2}", (c - m.abs_rel) / (c - o))
+                    }
+                    _ => String::new(),
+                };
+                s += &format!(
+                    "| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {gap} |\n",
+                    m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3
+                );
+            }
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn breakdown_by_hand() {
+        // A 1x4 image on the optical axis row (cy = 0): nothing there is road (a point on
+        // the axis is 1.65 m above the ground). Then a 2x1 image whose second row, at
+        // v - cy = 1 with fy = 1, puts a 2 m point on the ground (1.65 - 2 < 0.3): road.
+        let intr = [1.0, 1.0, 0.0, 0.0];
+        let mut b = ErrorBreakdown::default();
+        let gt = [5.0f32, 15.0, 30.0, f32::INFINITY];
+        b.add(&gt, &[4.0, 18.0, 30.0, 1.0], (4, 1), intr);
+        assert_eq!(b.pixels, [1, 1, 1, 0, 0, 3]);
+        assert!((b.abs_rel[0] - 0.2).abs() < 1e-6 && (b.under[0] - 0.2).abs() < 1e-6);
+        assert!((b.abs_rel[1] - 0.2).abs() < 1e-6 && b.under[1] == 0.0);
+        assert!(b.abs_rel[2].abs() < 1e-9);
+        assert!((b.abs_rel[5] - 0.4).abs() < 1e-6);
+        b.add(&[50.0, 2.0], &[50.0, 1.0], (1, 2), intr);
+        assert_eq!(b.pixels, [2, 1, 1, 1, 1, 4]);
+        assert!((b.abs_rel[4] - 0.5).abs() < 1e-6 && (b.under[4] - 0.5).abs() < 1e-6);
+        let md = breakdown_markdown(&BTreeMap::from([(("k0".into(), "oracle".into()), b)]));
+        // 5 pixels, 0-10 m holds 2 of them and 0.7 of the 0.9 AbsRel summed.
+        assert!(
+            md.contains("| k0 | oracle | 0.40 / 0.350 / 0.78 / 1.00 |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn metrics_by_hand() {
+        let gt = [10.0f32, 20.0, f32::INFINITY, 90.0];
+        let pred = [12.0f32, 20.0, 5.0, 1.0];
+        let m = Metrics::of(&gt, &pred).unwrap();
+        assert!((m.abs_rel - 0.1).abs() < 1e-9); // (0.2 + 0) / 2
+        assert!((m.sq_rel - 0.2).abs() < 1e-9); // (4/10 + 0) / 2
+        assert!((m.rmse - 2f64.sqrt()).abs() < 1e-9);
+        assert_eq!((m.a1, m.a2, m.a3), (1.0, 1.0, 1.0));
+        assert!(Metrics::of(&[f32::INFINITY], &[1.0]).is_none());
+        let scaled = median_scaled(&[10.0, 20.0, 30.0], &[1.0, 2.0, 3.0]);
+        assert!(Metrics::of(&[10.0, 20.0, 30.0], &scaled).unwrap().abs_rel < 1e-6);
+    }
+
+    #[test]
+    fn beyond_range_is_published_as_infinity_and_scored_as_the_cap() {
+        let mut d = vec![5.0f32, 79.9, 80.0, 95.0];
+        far_to_infinity_slice(&mut d, 80.0);
+        assert_eq!(d, vec![5.0, 79.9, f32::INFINITY, f32::INFINITY]);
+        let t = crate::nets::far_to_infinity(&Tensor::from_slice(&[5.0f32, 80.0]), 80.0);
+        assert_eq!(Vec::<f32>::try_from(&t).unwrap(), vec![5.0, f32::INFINITY]);
+        // A surface at 50 m published as +inf scores as 80 m; NaN (unknown) is left out.
+        let m = Metrics::of(&[50.0, 10.0], &[f32::INFINITY, f32::NAN]).unwrap();
+        assert!((m.abs_rel - 0.6).abs() < 1e-9, "{m:?}");
+    }
+
+    #[test]
+    fn bootstrap_interval_holds_the_mean_and_narrows_with_agreeing_scenes() {
+        let spread = [0.1, 0.3, 0.2, 0.4, 0.25, 0.15];
+        let (m, lo, hi) = bootstrap_mean(&spread, 2000, 0).unwrap();
+        assert!((m - 0.233_333).abs() < 1e-5);
+        assert!(lo < m && m < hi && lo >= 0.1 && hi <= 0.4, "{lo} {m} {hi}");
+        let (_, lo2, hi2) = bootstrap_mean(&[0.2; 6], 2000, 0).unwrap();
+        assert!(
+            (lo2 - 0.2).abs() < 1e-12 && (hi2 - 0.2).abs() < 1e-12,
+            "{lo2} {hi2}"
+        );
+        assert_eq!(
+            bootstrap_mean(&spread, 500, 7),
+            bootstrap_mean(&spread, 500, 7)
+        );
+        assert!(bootstrap_mean(&[], 10, 0).is_none());
+        let a: BTreeMap<String, f64> = [("s1".into(), 0.3), ("s2".into(), 0.5)].into();
+        let b: BTreeMap<String, f64> = [("s2".into(), 0.1), ("s3".into(), 0.9)].into();
+        assert_eq!(paired_differences(&a, &b), vec![0.4]);
+    }
+
+    /// True depth of a static scene (a ground plane 1.65 m below the camera and a wall at
+    /// `wall` metres, sky above) seen by a pinhole camera: metres along the optical axis.
+    fn static_scene(h: usize, w: usize, intr: [f64; 4], wall: f64) -> Vec<f32> {
+        let [fx, fy, cx, cy] = intr;
+        let mut d = vec![f32::INFINITY; h * w];
+        for v in 0..h {
+            for u in 0..w {
+                let (x, y) = ((u as f64 - cx) / fx, (v as f64 - cy) / fy);
+                // Ground: y = 1.65 (camera y down), so z = 1.65 / y; the wall's x > 2 m side
+                // is a facade at x = 4 m: z = 4 / x.
+                let mut z = f64::INFINITY;
+                if y > 1e-6 {
+                    z = z.min(defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M / y);
+                }
+                if x > 1e-6 {
+                    z = z.min(4.0 / x);
+                }
+                z = z.min(wall);
+                if y < -0.05 && x.abs() < 0.2 {
+                    z = f64::INFINITY; // a gap in the wall: sky
+                }
+                d[v * w + u] = z as f32;
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn forward_warp_by_the_true_motion_beats_copy_last_on_a_static_scene() {
+        let (h, w) = (64usize, 128usize);
+        let intr = [74.0, 74.0, 63.5, 31.5];
+        // The camera drives 1 m per frame forward; k = 5 frames ahead the wall is 5 m nearer.
+        let now = static_scene(h, w, intr, 40.0);
+        let later = static_scene(h, w, intr, 35.0);
+        let motion = Isometry3::translation(0.0, 0.0, -5.0);
+        let warped = forward_warp_depth(&now, h, w, intr, &motion);
+        let copy = Metrics::of(&later, &now).unwrap().abs_rel;
+        let warp = Metrics::of(&later, &warped).unwrap().abs_rel;
+        assert!(warp < 0.5 * copy, "warp {warp} vs copy-last {copy}");
+        // Sky is never splatted: the gap in the wall stays +inf, not covered by a surface.
+        let gap = (10 * w) + 64;
+        assert!(now[gap].is_infinite() && warped[gap].is_infinite());
+        // No motion: the warp is the identity.
+        let same = forward_warp_depth(&now, h, w, intr, &Isometry3::identity());
+        assert!(same
+            .iter()
+            .zip(&now)
+            .all(|(a, b)| a == b || (a - b).abs() < 1e-4));
+    }
+}

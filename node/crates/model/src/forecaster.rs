@@ -1,0 +1,281 @@
+//! The inference API for the node: one preprocessed frame at a time, each frame encoded once
+//! (RGB and flow features kept in a ring buffer), forecasts for every horizon as soon as a
+//! window is complete.
+
+use super::config::ModelConfig;
+use super::eval::load_forecaster_on;
+use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use super::train::load_oracle_on;
+use super::weights::WeightSet;
+use anyhow::{bail, Result};
+use std::collections::VecDeque;
+use tch::{nn, Device, Kind, Tensor};
+
+/// Numeric precision of inference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    /// CUDA only.
+    F16,
+    Bf16,
+}
+
+impl Precision {
+    pub fn kind(self) -> Kind {
+        match self {
+            Precision::F32 => Kind::Float,
+            Precision::F16 => Kind::Half,
+            Precision::Bf16 => Kind::BFloat16,
+        }
+    }
+}
+
+/// A forecast for one horizon.
+#[derive(Debug)]
+pub struct Forecast {
+    /// Horizon in frames.
+    pub k: usize,
+    /// Depth in metres along the optical axis, H x W at model resolution (f32, CPU).
+    pub depth: Tensor,
+}
+
+struct Head {
+    k: usize,
+    net: DeFNet,
+    _vs: nn::VarStore,
+}
+
+struct Cached {
+    rgb: Vec<Tensor>,
+    /// Per head, its flow features.
+    flow: Vec<Vec<Tensor>>,
+}
+
+/// Streaming depth forecaster over a shared Oracle encoder and one DeFNet head per horizon.
+pub struct Forecaster {
+    pub config: ModelConfig,
+    pub device: Device,
+    pub precision: Precision,
+    oracle: Oracle,
+    _oracle_vs: nn::VarStore,
+    heads: Vec<Head>,
+    cache: VecDeque<Cached>,
+}
+
+impl Forecaster {
+    /// Loads the Oracle and the forecaster of each of `horizons` from `weights`.
+    pub fn load(
+        weights: &WeightSet,
+        horizons: &[usize],
+        device: Device,
+        precision: Precision,
+    ) -> Result<Self> {
+        check_precision(device, precision)?;
+        let (ovs, oracle, config) = load_oracle_on(weights.oracle(), device)?;
+        let mut heads = Vec::new();
+        for &k in horizons {
+            let file = weights.forecaster(k);
+            let (vs, net, cfg) = load_forecaster_on(&file, device)?;
+            if (cfg.height, cfg.width) != (config.height, config.width) {
+                bail!(
+                    "{file} was trained for {}x{}, the oracle for {}x{}",
+                    cfg.width,
+                    cfg.height,
+                    config.width,
+                    config.height
+                );
+            }
+            heads.push(Head { k, net, _vs: vs });
+        }
+        Ok(Self::assemble(
+            config, device, precision, oracle, ovs, heads,
+        ))
+    }
+
+    /// A forecaster with freshly initialised (untrained) weights, e.g. for benchmarks at sizes
+    /// without shipped weights.
+    pub fn untrained(
+        config: &ModelConfig,
+        horizons: &[usize],
+        device: Device,
+        precision: Precision,
+    ) -> Result<Self> {
+        check_precision(device, precision)?;
+        let ovs = nn::VarStore::new(device);
+        let oracle = Oracle::new(&ovs.root(), config);
+        let heads = horizons
+            .iter()
+            .map(|&k| {
+                let vs = nn::VarStore::new(device);
+                let net = DeFNet::new(
+                    &vs.root(),
+                    &ModelConfig {
+                        horizon: k,
+                        ..config.clone()
+                    },
+                    true,
+                );
+                Head { k, net, _vs: vs }
+            })
+            .collect();
+        Ok(Self::assemble(
+            config.clone(),
+            device,
+            precision,
+            oracle,
+            ovs,
+            heads,
+        ))
+    }
+
+    fn assemble(
+        config: ModelConfig,
+        device: Device,
+        precision: Precision,
+        oracle: Oracle,
+        mut ovs: nn::VarStore,
+        mut heads: Vec<Head>,
+    ) -> Self {
+        cast(&mut ovs, precision);
+        for h in &mut heads {
+            cast(&mut h._vs, precision);
+        }
+        Forecaster {
+            config,
+            device,
+            precision,
+            oracle,
+            _oracle_vs: ovs,
+            heads,
+            cache: VecDeque::new(),
+        }
+    }
+
+    /// Horizons served, frames.
+    pub fn horizons(&self) -> Vec<usize> {
+        self.heads.iter().map(|h| h.k).collect()
+    }
+
+    /// Forgets past frames (after a gap or a jump back in time).
+    pub fn reset(&mut self) {
+        self.cache.clear();
+    }
+
+    fn prepare(&self, x: &Tensor) -> Tensor {
+        x.to_device(self.device)
+            .to_kind(self.precision.kind())
+            .unsqueeze(0)
+    }
+
+    fn encode(&self, image: &Tensor, flow: &Tensor) -> Cached {
+        let rgb = self
+            .oracle
+            .encoder
+            .forward(&normalise(&self.prepare(image)));
+        let f = self.prepare(flow);
+        Cached {
+            rgb,
+            flow: self.heads.iter().map(|h| h.net.encode_flow(&f)).collect(),
+        }
+    }
+
+    fn forecast(&self, frames: &[&Cached]) -> Vec<Forecast> {
+        let (h, w) = (self.config.height, self.config.width);
+        self.heads
+            .iter()
+            .enumerate()
+            .map(|(i, head)| {
+                let rgb: Vec<Vec<Tensor>> = frames
+                    .iter()
+                    .map(|c| c.rgb.iter().map(|t| t.shallow_clone()).collect())
+                    .collect();
+                let flow: Vec<Vec<Tensor>> = frames
+                    .iter()
+                    .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
+                    .collect();
+                let out = head.net.forward(&rgb, &flow, h, w);
+                let depth = logit_to_depth(
+                    &out.logit.to_kind(Kind::Float),
+                    self.config.min_depth,
+                    self.config.max_depth,
+                );
+                Forecast {
+                    k: head.k,
+                    depth: depth.squeeze_dim(0).squeeze_dim(0).to_device(Device::Cpu),
+                }
+            })
+            .collect()
+    }
+
+    /// Adds frame t (image 3 x H x W in [0, 1], flow 2 x H x W in pixels, both at model
+    /// resolution) and returns the forecasts once the window (t-9, t-6, t-3, t) is complete.
+    pub fn push(&mut self, image: &Tensor, flow: &Tensor) -> Vec<Forecast> {
+        self.observe(image, flow);
+        self.forecast_latest()
+    }
+
+    /// Encodes frame t into the cache without forecasting (when the caller is behind and
+    /// only wants the newest window forecast).
+    pub fn observe(&mut self, image: &Tensor, flow: &Tensor) {
+        tch::no_grad(|| {
+            let c = self.encode(image, flow);
+            self.cache.push_back(c);
+            while self.cache.len() > self.config.span() {
+                self.cache.pop_front();
+            }
+        })
+    }
+
+    /// Whether the cache holds a complete window.
+    pub fn ready(&self) -> bool {
+        self.cache.len() >= self.config.span()
+    }
+
+    /// Forecasts from the window ending at the newest observed frame; empty until the window
+    /// is complete.
+    pub fn forecast_latest(&self) -> Vec<Forecast> {
+        if !self.ready() {
+            return Vec::new();
+        }
+        tch::no_grad(|| {
+            let first = self.cache.len() - self.config.span();
+            let frames: Vec<&Cached> = (0..self.config.window)
+                .map(|i| &self.cache[first + i * self.config.stride])
+                .collect();
+            self.forecast(&frames)
+        })
+    }
+
+    /// Uses another window length or stride than the weights were trained with (e.g. stride
+    /// 6 for a camera at twice the training frame rate). Clears the cache.
+    pub fn set_window(&mut self, window: usize, stride: usize) {
+        self.config.window = window.max(1);
+        self.config.stride = stride.max(1);
+        self.cache.clear();
+    }
+
+    /// Forecasts from a full window (oldest first) without the cache: every frame encoded anew.
+    pub fn forecast_window(&self, frames: &[(Tensor, Tensor)]) -> Vec<Forecast> {
+        tch::no_grad(|| {
+            let encoded: Vec<Cached> = frames.iter().map(|(i, f)| self.encode(i, f)).collect();
+            self.forecast(&encoded.iter().collect::<Vec<_>>())
+        })
+    }
+}
+
+fn check_precision(device: Device, precision: Precision) -> Result<()> {
+    if precision == Precision::F16 && !device.is_cuda() {
+        bail!("f16 inference needs CUDA (use f32 or bf16 on the CPU)");
+    }
+    Ok(())
+}
+
+fn cast(vs: &mut nn::VarStore, precision: Precision) {
+    match precision {
+        Precision::F32 => {}
+        Precision::F16 => vs.half(),
+        Precision::Bf16 => vs.bfloat16(),
+    }
+}

@@ -1,0 +1,981 @@
+//! Self-supervised training in two stages (README: Our reading of the paper): the Oracle, then
+//! DeFNet per horizon, warm-started from it (starting exactly as Copy-Last). Poses come from
+//! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
+
+use super::config::{ModelConfig, Preset};
+use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
+use super::geometry::rigid_flow;
+use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
+use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use super::pose::{PoseNet, PoseNetOptions};
+use crate::weights::WeightFile;
+use anyhow::{Context, Result};
+use defnet_flow::FlowSource;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
+
+/// What to train.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Stage {
+    /// The after-the-fact depth network (stage 1).
+    Oracle,
+    /// DeFNet for horizon `k`, from the Oracle at `oracle` (stage 2).
+    Forecast { k: usize, oracle: PathBuf },
+}
+
+fn tiny() -> Preset {
+    Preset::Tiny
+}
+
+/// Default weight of the forecast stage's distillation term.
+pub const DEFAULT_DISTILL: f64 = 0.2;
+
+/// Where the view synthesis gets its ego-motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum PoseSource {
+    /// Relative poses from the bags' /tf: metric depth.
+    #[default]
+    Odometry,
+    /// The paper's pose network (PCAB, L_pc), trained jointly with the Oracle: depth up to
+    /// scale (metric via the camera height).
+    Learned,
+}
+
+/// Stage widths of the pose network of a preset (ResNet-18 layout).
+pub fn pose_widths(preset: Preset) -> [i64; 4] {
+    match preset {
+        Preset::Tiny => [16, 32, 64, 128],
+        Preset::Paper => [64, 128, 256, 512],
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn monodepth2_translation_scale() -> f64 {
+    0.01
+}
+
+/// Default of [`TrainOptions::pose_translation_scale`]: a driving camera moves about a metre
+/// per frame, a fraction of the depth's geometric mean that [`unit_scale`] divides by, so an
+/// output of order one covers it (monodepth2's 0.01 would need outputs of tens).
+pub const DEFAULT_POSE_TRANSLATION_SCALE: f64 = 1.0;
+
+/// Training options. Defaults: what the shipped weights used, except the logit prior, which
+/// training from scratch needs (the shipped Oracle's last run, a fine-tune, turned it off).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub stage: Stage,
+    /// Network preset of the Oracle stage (the forecast stage takes the Oracle's).
+    #[serde(default = "tiny")]
+    pub preset: Preset,
+    pub steps: usize,
+    /// Stop after this many minutes even if `steps` are not done.
+    pub minutes: Option<f64>,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub weights: LossWeights,
+    pub automask: bool,
+    pub use_flow: bool,
+    /// Standard deviation of the additive noise on the flow input, pixels (plus 10 % of it as
+    /// a relative error), so the model cannot lean on exact rendered flow.
+    pub flow_noise: f64,
+    pub pyramid_levels: usize,
+    pub checkpoint_every: usize,
+    /// Forecast stage: weight of the L1 distance between the forecast's disparity logit and
+    /// the frozen Oracle's on the observed frame t+k. Self-supervised: the Oracle never saw a
+    /// depth label; it tells the forecaster what depth view synthesis gives for t+k where the
+    /// photometric loss is uninformative (sky, textureless road, masked pixels).
+    #[serde(default)]
+    pub distill: f64,
+    /// Ego-motion of the view synthesis. The forecast stage takes the Oracle's.
+    #[serde(default)]
+    pub pose_source: PoseSource,
+    /// The pose network's PCAB (off: the paper's no-PCAB ablation).
+    #[serde(default = "yes")]
+    pub pcab: bool,
+    /// Depth (metres) that the anti-saturation prior pulls the mean disparity logit towards.
+    /// `None`: logit 0, i.e. about 0.2 m with the tiny range, which the first shipped Oracles
+    /// used; it parked the automasked sky at the near end and, with learned poses (scale
+    /// free), dragged the whole depth there.
+    #[serde(default)]
+    pub prior_depth: Option<f64>,
+    /// Weight of that prior (files from before it existed: 1e-2). The mean logit of a scene
+    /// whose sky is far lies well below that of 10 m, so once the flow-consistency term
+    /// places the sky, the prior fights it.
+    #[serde(default = "default_prior_weight")]
+    pub prior_weight: f64,
+    /// Oracle stage: start from the weights in this file (every variable whose name and shape
+    /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
+    /// fine-tune the shipped Oracle on drives of your own.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+    /// Learned poses: the factor on the pose net's translation output (depth units per unit
+    /// of its last layer). Files from before it existed used monodepth2's 0.01.
+    #[serde(default = "monodepth2_translation_scale")]
+    pub pose_translation_scale: f64,
+    /// Learned poses: the pose net also sees the optical flow between its two images (the
+    /// flow the node consumes anyway). Files from before it existed had no flow input.
+    #[serde(default)]
+    pub pose_flow: bool,
+    /// Weight of the flow-consistency term: the robust distance (pixels) between the flow
+    /// that the predicted depth and the view synthesis' ego-motion imply for a static scene
+    /// and the input optical flow of the target to its next frame (GeoNet's and DF-Net's
+    /// cross-task consistency). Flow is an input of the node, never a depth label; it gives
+    /// depth a signal where the photometric loss has none (textureless sky and road).
+    #[serde(default)]
+    pub flow_consistency: f64,
+    /// The flow-consistency term only on pixels the photometric automask keeps (objects
+    /// moving with the camera show the flow of infinity). Files from before it: off.
+    #[serde(default)]
+    pub flow_automask: bool,
+    /// With the automask: also keep pixels whose input flow differs from the flow of
+    /// infinity (rotation only, under the ego-motion) by more than this many pixels, i.e.
+    /// that show parallax. Textureless walls and road lose the photometric automask (the
+    /// unwarped source explains them as well) although their flow fixes their depth; a car
+    /// at the ego's speed shows no parallax and stays masked. 0: off (files from before it).
+    #[serde(default)]
+    pub flow_parallax_px: f64,
+    /// Forecast stage: weight of the paper's Eq. 2 as a dense loss, the L1 distance per
+    /// pyramid level between the forecast features and the frozen Oracle encoder's features
+    /// of the observed frame t+k (self-supervised like the distillation).
+    #[serde(default)]
+    pub feature_loss: f64,
+    /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
+    /// topic, or DIS on their images with the node's default settings (`flow.*`).
+    /// Files from before it: the topic.
+    #[serde(default = "topic_flow")]
+    pub flow_source: FlowSource,
+    /// Continue from `NAME.safetensors` and its step count, if present.
+    pub resume: bool,
+}
+
+fn topic_flow() -> FlowSource {
+    FlowSource::Topic
+}
+
+/// The DIS settings of `source` for training and evaluation: the node's defaults.
+pub fn dis_of(source: FlowSource) -> Option<defnet_flow::DisOptions> {
+    (source == FlowSource::Builtin).then_some(defnet_flow::DisOptions::NODE)
+}
+
+/// Default of [`TrainOptions::flow_consistency`].
+pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
+
+/// Default of [`TrainOptions::feature_loss`].
+pub const DEFAULT_FEATURE_LOSS: f64 = 0.1;
+
+/// Scale of the flow-consistency term's robust penalty, pixels: `s ln(1 + e / s)` is L1 for
+/// small errors and grows only logarithmically for the flow of moving vehicles.
+const FLOW_ROBUST_SCALE: f64 = 1.0;
+
+fn default_prior_weight() -> f64 {
+    DEFAULT_PRIOR_WEIGHT
+}
+
+/// Default of [`TrainOptions::prior_weight`].
+pub const DEFAULT_PRIOR_WEIGHT: f64 = 1e-2;
+
+/// Default of [`TrainOptions::prior_depth`], metres: a typical depth of a driving scene.
+pub const DEFAULT_PRIOR_DEPTH: f64 = 10.0;
+
+impl TrainOptions {
+    pub fn new(stage: Stage) -> Self {
+        let stage_is_forecast = stage != Stage::Oracle;
+        let lr = if stage == Stage::Oracle { 5e-4 } else { 1e-4 };
+        TrainOptions {
+            stage,
+            preset: Preset::Tiny,
+            steps: 2000,
+            minutes: None,
+            batch: 8,
+            lr,
+            seed: 0,
+            weights: LossWeights::monodepth2(),
+            automask: true,
+            use_flow: true,
+            flow_noise: 0.5,
+            pyramid_levels: 3,
+            checkpoint_every: 200,
+            distill: if stage_is_forecast {
+                DEFAULT_DISTILL
+            } else {
+                0.0
+            },
+            pose_source: PoseSource::Odometry,
+            pcab: true,
+            prior_depth: Some(DEFAULT_PRIOR_DEPTH),
+            prior_weight: DEFAULT_PRIOR_WEIGHT,
+            init: None,
+            pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
+            pose_flow: true,
+            flow_consistency: DEFAULT_FLOW_CONSISTENCY,
+            flow_automask: true,
+            flow_parallax_px: 0.0,
+            feature_loss: if stage_is_forecast {
+                DEFAULT_FEATURE_LOSS
+            } else {
+                0.0
+            },
+            flow_source: FlowSource::Topic,
+            resume: false,
+        }
+    }
+}
+
+/// What is saved beside the weights (`NAME.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub config: ModelConfig,
+    pub options: TrainOptions,
+    pub step: usize,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+    pub last_loss: f64,
+}
+
+/// One logged training step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LogLine {
+    pub step: usize,
+    pub seconds: f64,
+    pub loss: f64,
+    pub photometric: f64,
+    pub smoothness: f64,
+    pub automask_kept: f64,
+    /// Flow-consistency error (robust, pixels); 0 when the term is off.
+    #[serde(default)]
+    pub flow_consistency: f64,
+}
+
+/// A batch of CPU tensors on the training device.
+fn stack(ts: &[&Tensor], device: tch::Device) -> Tensor {
+    Tensor::stack(ts, 0).to_device(device)
+}
+
+/// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses.
+fn view_synthesis_loss(
+    seqs: &[Sequence],
+    batch: &[(usize, usize, [usize; 2])],
+    logit: &Tensor,
+    opt: &TrainOptions,
+    cfg: &ModelConfig,
+    device: tch::Device,
+    pose: Option<(&PoseNet, bool)>,
+) -> (Tensor, [f64; 4]) {
+    let target = stack(
+        &batch
+            .iter()
+            .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+            .collect::<Vec<_>>(),
+        device,
+    );
+    let sources: Vec<Tensor> = (0..2)
+        .map(|i| {
+            stack(
+                &batch
+                    .iter()
+                    .map(|(s, _, src)| &seqs[*s].frames[src[i]].image)
+                    .collect::<Vec<_>>(),
+                device,
+            )
+        })
+        .collect();
+    let odometry = || -> Vec<Tensor> {
+        (0..2)
+            .map(|i| {
+                Tensor::stack(
+                    &batch
+                        .iter()
+                        .map(|(s, t, src)| {
+                            relative_pose(&seqs[*s], src[i], *t)
+                                .expect("training checked that every sequence has poses")
+                        })
+                        .collect::<Vec<_>>(),
+                    0,
+                )
+                .to_device(device)
+            })
+            .collect()
+    };
+    // Learned: T_source_target from the pose net, with L_pc between the past and the future
+    // step while the pose net trains (the sources are target-1 and target+1).
+    let (poses, pc) = match pose {
+        None => (odometry(), None),
+        Some((net, trains)) => {
+            let flows: Vec<Option<Tensor>> = (0..2)
+                .map(|i| {
+                    net.uses_flow().then(|| {
+                        stack(
+                            &batch
+                                .iter()
+                                .map(|(s, t, src)| pair_flow(&seqs[*s], src[i], *t))
+                                .collect::<Vec<_>>()
+                                .iter()
+                                .collect::<Vec<_>>(),
+                            device,
+                        )
+                    })
+                })
+                .collect();
+            let run = || -> Vec<Tensor> {
+                sources
+                    .iter()
+                    .zip(&flows)
+                    .map(|(s, f)| net.forward(s, &target, f.as_ref()))
+                    .collect()
+            };
+            let p: Vec<Tensor> = if trains { run() } else { tch::no_grad(run) };
+            let pc = trains.then(|| pose_consistency(&p[0], &p[1]));
+            (p, pc)
+        }
+    };
+    let k = stack(
+        &batch
+            .iter()
+            .map(|(s, _, _)| &seqs[*s].k)
+            .collect::<Vec<_>>(),
+        device,
+    );
+    let depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
+    let depth = if pose.is_some() {
+        unit_scale(&depth)
+    } else {
+        depth
+    };
+    let views = Views {
+        target: &target,
+        sources: &sources,
+        t_source_target: &poses,
+        k: &k,
+    };
+    let (photo, mask) = pyramid_photometric_loss(
+        &views,
+        &depth,
+        opt.pyramid_levels,
+        &opt.weights,
+        opt.automask,
+    );
+    let smooth = smoothness(&logit.sigmoid(), &target);
+    // Keeps the sigmoid out of saturation early on (without it the disparity sigmoid saturated
+    // to the near end in training from scratch), around a plausible depth: a
+    // prior at logit 0 (0.2 m) pushed the automasked sky to the near end to balance the mean.
+    let prior = opt
+        .prior_depth
+        .map_or(0.0, |d| depth_to_logit(d, cfg.min_depth, cfg.max_depth));
+    let reg = (logit.mean(Kind::Float) - prior).square() * opt.prior_weight;
+    let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
+    if let Some(pc) = pc {
+        loss += pc * opt.weights.pose_consistency;
+    }
+    let mut flow_err = 0.0;
+    if opt.flow_consistency > 0.0 {
+        // The flow of frame target+1 lives on the target's grid and points into target+1,
+        // the second source.
+        if batch.iter().all(|(_, t, src)| src[1] == t + 1) {
+            let clean = stack(
+                &batch
+                    .iter()
+                    .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
+                    .collect::<Vec<_>>(),
+                device,
+            );
+            let observed = noisy_flow(&clean, opt.flow_noise);
+            let rigid = rigid_flow(&depth, &poses[1], &k);
+            // On the flow as given (the noise is augmentation, not evidence of parallax).
+            let parallax = (opt.flow_parallax_px > 0.0).then(|| {
+                let infinity = rigid_flow(&(depth.ones_like() * 1e6), &poses[1], &k).detach();
+                (&clean - infinity)
+                    .square()
+                    .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+                    .sqrt()
+                    .gt(opt.flow_parallax_px)
+                    .to_kind(Kind::Float)
+            });
+            let e = (rigid - &observed)
+                .square()
+                .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+                .clamp_min(1e-8)
+                .sqrt();
+            let robust = (e / FLOW_ROBUST_SCALE).log1p() * FLOW_ROBUST_SCALE;
+            // Only where the photometric automask keeps the pixel: a car driving at the ego's
+            // speed shows the flow of infinity, and the unwarped source explains it best.
+            let robust = if opt.flow_automask {
+                let m = match &parallax {
+                    Some(p) => mask.detach().maximum(p),
+                    None => mask.detach(),
+                };
+                (robust * &m).sum(Kind::Float) / (m.sum(Kind::Float) + 1.0)
+            } else {
+                robust.mean(Kind::Float)
+            };
+            flow_err = robust.double_value(&[]);
+            loss += robust * opt.flow_consistency;
+        }
+    }
+    let kept = mask.mean(Kind::Float).double_value(&[]);
+    (
+        loss,
+        [
+            photo.double_value(&[]),
+            smooth.double_value(&[]),
+            kept,
+            flow_err,
+        ],
+    )
+}
+
+/// The optical flow from frame `source` to its neighbour `target` of `seq`, pixels: frame
+/// t's flow runs from t-1 to t on t-1's grid, so for the source t+1 the negated flow of t+1
+/// stands in (on t's grid: near enough for the pose net's input). Zeros for other pairs.
+pub fn pair_flow(seq: &Sequence, source: usize, target: usize) -> Tensor {
+    if source + 1 == target {
+        seq.frames[target].flow.shallow_clone()
+    } else if source == target + 1 {
+        -&seq.frames[source].flow
+    } else {
+        seq.frames[target].flow.zeros_like()
+    }
+}
+
+/// The disparity logit whose depth is `depth` metres (inverse of `logit_to_depth`).
+pub fn depth_to_logit(depth: f64, min_depth: f64, max_depth: f64) -> f64 {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    let s = ((1.0 / depth - min_disp) / (max_disp - min_disp)).clamp(1e-6, 1.0 - 1e-6);
+    (s / (1.0 - s)).ln()
+}
+
+/// `depth` (B x 1 x H x W) divided by each image's geometric mean, differentiated through,
+/// so that the result and every loss on it ignore the depth's overall scale. With learned
+/// poses the view synthesis sees this: depth and translation are only defined up to one
+/// factor, and without a fixed gauge they drifted together to the near end of the range
+/// (Wang et al., CVPR 2018, normalise by the mean for the same reason; the log mean is less
+/// swayed by sky at the far end). The raw depth's scale is left to the logit prior; metric
+/// scale comes from the camera height.
+pub fn unit_scale(depth: &Tensor) -> Tensor {
+    let b = depth.size()[0];
+    let log_mean = depth
+        .clamp_min(1e-6)
+        .log()
+        .view([b, -1])
+        .mean_dim(1, false, Kind::Float);
+    depth / log_mean.exp().view([b, 1, 1, 1])
+}
+
+fn noisy_flow(flow: &Tensor, sigma: f64) -> Tensor {
+    if sigma <= 0.0 {
+        return flow.shallow_clone();
+    }
+    flow * (1.0 + flow.randn_like() * (0.1 * sigma.min(1.0))) + flow.randn_like() * sigma
+}
+
+/// Copies the variables of `src` whose names exist in `dst`; returns how many.
+pub fn copy_matching(dst: &nn::VarStore, src: &nn::VarStore) -> usize {
+    copy_named(dst, src.variables())
+}
+
+/// Copies each named tensor of `src` onto the variable of `dst` with that name and shape;
+/// returns how many.
+fn copy_named(dst: &nn::VarStore, src: impl IntoIterator<Item = (String, Tensor)>) -> usize {
+    let src: std::collections::HashMap<String, Tensor> = src.into_iter().collect();
+    let mut n = 0;
+    tch::no_grad(|| {
+        for (name, mut v) in dst.variables() {
+            if let Some(s) = src.get(&name) {
+                if s.size() == v.size() {
+                    v.copy_(s);
+                    n += 1;
+                }
+            }
+        }
+    });
+    n
+}
+
+/// Loads an Oracle (weights + config) onto `device`, frozen: a path `NAME.safetensors` (config
+/// in `NAME.json`) or a [`WeightFile`].
+pub fn load_oracle_on(
+    file: impl Into<WeightFile>,
+    device: tch::Device,
+) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
+    let file = file.into();
+    let cfg = file.checkpoint()?.config;
+    let mut vs = nn::VarStore::new(device);
+    let oracle = Oracle::new(&vs.root(), &cfg);
+    file.load_into(&mut vs)?;
+    vs.freeze();
+    Ok((vs, oracle, cfg))
+}
+
+/// The pose net that `opt` trains for `preset`.
+pub fn pose_net_options(opt: &TrainOptions, preset: Preset) -> PoseNetOptions {
+    PoseNetOptions {
+        widths: pose_widths(preset),
+        pcab: opt.pcab,
+        translation_scale: opt.pose_translation_scale,
+        flow: opt.pose_flow,
+    }
+}
+
+/// Loads the pose net saved with a learned-pose Oracle onto `device`, frozen.
+pub fn load_pose_net(file: impl Into<WeightFile>, device: tch::Device) -> Result<PoseNet> {
+    let file = file.into();
+    let c = file.checkpoint()?;
+    // The variables outlive their store: tensors are reference counted.
+    let mut vs = nn::VarStore::new(device);
+    let net = PoseNet::new(
+        &(vs.root() / "pose"),
+        pose_net_options(&c.options, c.config.preset),
+    );
+    file.load_into(&mut vs).context("loading the pose net")?;
+    vs.freeze();
+    Ok(net)
+}
+
+/// [`load_oracle_on`] the CPU.
+pub fn load_oracle(file: impl Into<WeightFile>) -> Result<(nn::VarStore, Oracle, ModelConfig)> {
+    load_oracle_on(file, tch::Device::Cpu)
+}
+
+/// The JSON saved beside the weights (`NAME.json`).
+pub fn load_checkpoint(file: impl Into<WeightFile>) -> Result<Checkpoint> {
+    file.into().checkpoint()
+}
+
+/// Trains on the `train` split of `data` and writes `out/NAME.{safetensors,json,log.jsonl}`.
+pub fn train(
+    data: &Path,
+    out: &Path,
+    name: &str,
+    opt: &TrainOptions,
+    progress: &indicatif::ProgressBar,
+) -> Result<Checkpoint> {
+    tch::manual_seed(opt.seed as i64);
+    // CUDA when present; the data stay on the CPU and each batch moves.
+    let device = tch::Device::cuda_if_available();
+    tracing::info!(?device, preset = ?opt.preset, "training");
+    let mut rng = ChaCha8Rng::seed_from_u64(opt.seed);
+    std::fs::create_dir_all(out)?;
+    let (oracle_vs, oracle, cfg) = match &opt.stage {
+        Stage::Oracle => {
+            let vs = nn::VarStore::new(device);
+            let cfg = ModelConfig::of(opt.preset, 0);
+            let o = Oracle::new(&vs.root(), &cfg);
+            (vs, o, cfg)
+        }
+        Stage::Forecast { k, oracle } => {
+            let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
+            cfg.horizon = *k;
+            (vs, o, cfg)
+        }
+    };
+    // Batch norm (paper preset) learns only while the Oracle itself trains.
+    oracle.encoder.set_train(opt.stage == Stage::Oracle);
+    // The pose net lives in the Oracle's file: trained with it, frozen for the forecasters.
+    let mut opt = opt.clone();
+    let pose_net = match &opt.stage {
+        Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
+            PoseNet::new(
+                &(oracle_vs.root() / "pose"),
+                pose_net_options(&opt, opt.preset),
+            )
+        }),
+        Stage::Forecast { oracle: path, .. } => {
+            let o = load_checkpoint(path)?.options;
+            opt.pose_source = o.pose_source;
+            opt.pcab = o.pcab;
+            opt.pose_flow = o.pose_flow;
+            opt.pose_translation_scale = o.pose_translation_scale;
+            if o.pose_source == PoseSource::Learned {
+                Some(load_pose_net(path, device)?)
+            } else {
+                None
+            }
+        }
+    };
+    let opt = &opt;
+    let pose_trains = opt.stage == Stage::Oracle;
+    if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
+        let tensors = Tensor::read_safetensors(init)
+            .with_context(|| format!("reading the initial weights {}", init.display()))?;
+        let copied = copy_named(&oracle_vs, tensors);
+        anyhow::ensure!(
+            copied > 0,
+            "{}: no variable matches this preset's Oracle",
+            init.display()
+        );
+        tracing::info!(copied, of = oracle_vs.len(), init = %init.display(), "initial weights");
+    }
+    let bags = dataset_bags(data, "train")?;
+    anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
+    let seqs: Vec<Sequence> = bags
+        .iter()
+        .map(|b| load_sequence_with(b, &cfg, DepthLabels::Never, dis_of(opt.flow_source)))
+        .collect::<Result<_>>()?;
+    if opt.pose_source == PoseSource::Odometry {
+        if let Some((bag, _)) = bags.iter().zip(&seqs).find(|(_, s)| !s.has_poses()) {
+            anyhow::bail!(
+                "{}: frames without a camera pose on /tf; odometry poses need /tf for every \
+                 frame (train with --pose-source learned instead)",
+                bag.display()
+            );
+        }
+    }
+
+    // (sequence, target, [source, source]) candidates.
+    let k = cfg.horizon;
+    let mut candidates = Vec::new();
+    for (si, s) in seqs.iter().enumerate() {
+        let n = s.frames.len();
+        let first = if k == 0 { 1 } else { cfg.span() - 1 };
+        for t in first..n {
+            let target = t + k;
+            if target + 1 < n {
+                candidates.push((si, t, target));
+            }
+        }
+    }
+    anyhow::ensure!(
+        !candidates.is_empty(),
+        "sequences too short for horizon {k}"
+    );
+
+    let mut vs = nn::VarStore::new(device);
+    let defnet = match &opt.stage {
+        Stage::Oracle => None,
+        Stage::Forecast { .. } => {
+            let d = DeFNet::new(&vs.root(), &cfg, opt.use_flow);
+            // Warm start: the Oracle's decoder (its encoder stays shared and frozen).
+            let copied = copy_matching(&vs, &oracle_vs);
+            tracing::info!(copied, "warm-started DeFNet from the Oracle");
+            Some(d)
+        }
+    };
+    let mut oracle_vs = oracle_vs;
+    let trained_vs: &mut nn::VarStore = if defnet.is_some() {
+        &mut vs
+    } else {
+        &mut oracle_vs
+    };
+    let weights_path = out.join(format!("{name}.safetensors"));
+    let mut first_step = 1;
+    if opt.resume && weights_path.exists() {
+        let c = load_checkpoint(&weights_path)?;
+        trained_vs.load(&weights_path)?;
+        first_step = c.step + 1;
+        // Adam's moments are not saved: they restart from zero.
+        tracing::info!(step = c.step, "resuming from checkpoint");
+    }
+    let trained_vs: &nn::VarStore = trained_vs;
+    let mut optimizer = nn::Adam::default().build(trained_vs, opt.lr)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(opt.resume)
+        .write(true)
+        .truncate(!opt.resume)
+        .open(out.join(format!("{name}.log.jsonl")))?;
+    let started = std::time::Instant::now();
+    let mut last = 0.0;
+    let mut done = first_step - 1;
+    progress.set_length(opt.steps as u64);
+    for step in first_step..=opt.steps {
+        if opt
+            .minutes
+            .is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0)
+        {
+            break;
+        }
+        let batch: Vec<(usize, usize, [usize; 2])> = (0..opt.batch)
+            .map(|_| {
+                let (s, t, target) = candidates[rng.random_range(0..candidates.len())];
+                (s, if k == 0 { target } else { t }, [target - 1, target + 1])
+            })
+            .collect();
+        let (loss, terms) = match &defnet {
+            None => {
+                let img = stack(
+                    &batch
+                        .iter()
+                        .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+                        .collect::<Vec<_>>(),
+                    device,
+                );
+                let logit = oracle.forward(&img);
+                let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
+                view_synthesis_loss(
+                    &seqs,
+                    &b,
+                    &logit,
+                    opt,
+                    &cfg,
+                    device,
+                    pose_net.as_ref().map(|p| (p, pose_trains)),
+                )
+            }
+            Some(net) => {
+                let idx: Vec<Vec<usize>> = batch.iter().map(|(_, t, _)| window(&cfg, *t)).collect();
+                let rgb: Vec<Vec<Tensor>> = (0..cfg.window)
+                    .map(|w| {
+                        let img = stack(
+                            &batch
+                                .iter()
+                                .zip(&idx)
+                                .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].image)
+                                .collect::<Vec<_>>(),
+                            device,
+                        );
+                        tch::no_grad(|| oracle.encoder.forward(&normalise(&img)))
+                    })
+                    .collect();
+                let flow: Vec<Vec<Tensor>> = (0..cfg.window)
+                    .map(|w| {
+                        let f = stack(
+                            &batch
+                                .iter()
+                                .zip(&idx)
+                                .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].flow)
+                                .collect::<Vec<_>>(),
+                            device,
+                        );
+                        net.encode_flow(&noisy_flow(&f, opt.flow_noise))
+                    })
+                    .collect();
+                let out = net.forward(&rgb, &flow, cfg.height, cfg.width);
+                let b: Vec<(usize, usize, [usize; 2])> =
+                    batch.iter().map(|(s, t, src)| (*s, t + k, *src)).collect();
+                let (mut loss, terms) = view_synthesis_loss(
+                    &seqs,
+                    &b,
+                    &out.logit,
+                    opt,
+                    &cfg,
+                    device,
+                    pose_net.as_ref().map(|p| (p, pose_trains)),
+                );
+                if opt.distill > 0.0 || opt.feature_loss > 0.0 {
+                    let future = stack(
+                        &b.iter()
+                            .map(|(s, t, _)| &seqs[*s].frames[*t].image)
+                            .collect::<Vec<_>>(),
+                        device,
+                    );
+                    let teacher_feats =
+                        tch::no_grad(|| oracle.encoder.forward(&normalise(&future)));
+                    if opt.distill > 0.0 {
+                        let teacher = tch::no_grad(|| oracle.decoder.forward(&teacher_feats));
+                        loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
+                    }
+                    if opt.feature_loss > 0.0 {
+                        let levels = out.features.len().max(1) as f64;
+                        for (f, t) in out.features.iter().zip(&teacher_feats) {
+                            loss += (f - t).abs().mean(Kind::Float) * (opt.feature_loss / levels);
+                        }
+                    }
+                }
+                (loss, terms)
+            }
+        };
+        // Cosine decay to a tenth over the budget (steps or minutes, whichever ends first), and
+        // clipped gradients: without both, Adam at 5e-4 diverged late in an Oracle run.
+        let frac = (step as f64 / opt.steps as f64)
+            .max(
+                opt.minutes
+                    .map_or(0.0, |m| started.elapsed().as_secs_f64() / (m * 60.0)),
+            )
+            .min(1.0);
+        optimizer.set_lr(opt.lr * (0.1 + 0.45 * (1.0 + (std::f64::consts::PI * frac).cos())));
+        optimizer.backward_step_clip_norm(&loss, 1.0);
+        last = loss.double_value(&[]);
+        done = step;
+        let secs = started.elapsed().as_secs_f64();
+        let line = LogLine {
+            step,
+            seconds: secs,
+            loss: last,
+            photometric: terms[0],
+            smoothness: terms[1],
+            automask_kept: terms[2],
+            flow_consistency: terms[3],
+        };
+        writeln!(log, "{}", serde_json::to_string(&line)?)?;
+        progress.set_position(step as u64);
+        progress.set_message(format!(
+            "loss {last:.4} photo {:.4} smooth {:.3} kept {:.2} {:.1} samples/s",
+            terms[0],
+            terms[1],
+            terms[2],
+            (step * opt.batch) as f64 / secs
+        ));
+        if step % opt.checkpoint_every == 0 || step == opt.steps {
+            save(trained_vs, &weights_path, &cfg, opt, step, secs, last)?;
+        }
+    }
+    let secs = started.elapsed().as_secs_f64();
+    let c = save(trained_vs, &weights_path, &cfg, opt, done, secs, last)?;
+    crate::viz::plot_loss_log(
+        &out.join(format!("{name}.log.jsonl")),
+        &out.join(format!("{name}.loss.png")),
+    )?;
+    progress.finish_and_clear();
+    Ok(c)
+}
+
+fn save(
+    vs: &nn::VarStore,
+    path: &Path,
+    cfg: &ModelConfig,
+    opt: &TrainOptions,
+    step: usize,
+    secs: f64,
+    loss: f64,
+) -> Result<Checkpoint> {
+    vs.save(path)?;
+    let c = Checkpoint {
+        config: cfg.clone(),
+        options: opt.clone(),
+        step,
+        seconds: secs,
+        samples_per_second: (step * opt.batch) as f64 / secs.max(1e-9),
+        last_loss: loss,
+    };
+    std::fs::write(
+        path.with_extension("json"),
+        serde_json::to_string_pretty(&c)?,
+    )?;
+    Ok(c)
+}
+
+/// Which stages [`train_plan`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Stages {
+    /// The Oracle, then every horizon (side by side, one thread each).
+    All,
+    Oracle,
+    Forecast,
+}
+
+/// A training run of the Oracle and/or the forecasters, as `defnet train` runs it.
+#[derive(Debug, Clone)]
+pub struct TrainPlan {
+    /// Dataset folder (its train split), a folder of bags, or one bag.
+    pub data: PathBuf,
+    /// Where weights, configs and logs go.
+    pub out: PathBuf,
+    pub stages: Stages,
+    /// Forecast horizons, frames.
+    pub horizons: Vec<usize>,
+    /// The Oracle of the forecast stage (default: `out`'s).
+    pub oracle: Option<PathBuf>,
+    /// Ego-motion of the Oracle stage (default: [`pose_source_of`] the training bags).
+    pub pose_source: Option<PoseSource>,
+    /// CPU threads per job (default: 2 for the Oracle, 1 for each forecaster).
+    pub threads: Option<i32>,
+    /// Appended to the forecasters' names (ablations, e.g. `_noflow`).
+    pub suffix: String,
+}
+
+/// What one job of a [`TrainPlan`] trained.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub name: String,
+    pub checkpoint: Checkpoint,
+}
+
+/// Odometry when every training bag of `data` has /tf poses, the learned pose net otherwise.
+pub fn pose_source_of(data: &Path) -> Result<PoseSource> {
+    let bags = crate::data::dataset_bags(data, "train")?;
+    let mut all = !bags.is_empty();
+    for b in &bags {
+        all &= crate::data::bag_has_poses(b)?;
+    }
+    Ok(if all {
+        PoseSource::Odometry
+    } else {
+        PoseSource::Learned
+    })
+}
+
+/// Runs `plan`: the Oracle first (two threads), then the forecasters side by side (one
+/// thread each: two single-threaded jobs use 2 cores better than one job with two).
+/// `options` gives each job its options (the stage and pose source are then set here);
+/// `progress` a bar for the job of that name.
+pub fn train_plan(
+    plan: &TrainPlan,
+    options: &(dyn Fn(Stage) -> TrainOptions + Sync),
+    progress: &(dyn Fn(&str) -> indicatif::ProgressBar + Sync),
+) -> Result<Vec<Trained>> {
+    let trains_oracle = plan.stages != Stages::Forecast;
+    // The forecast stage takes the pose source of its Oracle.
+    let pose_source = match plan.pose_source {
+        Some(p) => {
+            if !trains_oracle {
+                tracing::warn!("the pose source is ignored: the forecast stage takes the Oracle's");
+            }
+            p
+        }
+        None if !trains_oracle => PoseSource::default(),
+        None => {
+            let p = pose_source_of(&plan.data)?;
+            tracing::info!(pose_source = ?p, "pose source from the training bags' /tf");
+            p
+        }
+    };
+    let mut trained = Vec::new();
+    if trains_oracle {
+        tch::set_num_threads(plan.threads.unwrap_or(2));
+        let mut o = options(Stage::Oracle);
+        o.pose_source = pose_source;
+        let name = crate::weights::ORACLE;
+        let checkpoint = train(&plan.data, &plan.out, name, &o, &progress(name))?;
+        trained.push(Trained {
+            name: name.into(),
+            checkpoint,
+        });
+    }
+    if plan.stages != Stages::Oracle {
+        tch::set_num_threads(plan.threads.unwrap_or(1));
+        let oracle = plan.oracle.clone().unwrap_or_else(|| {
+            plan.out.join(format!(
+                "{}.{}",
+                crate::weights::ORACLE,
+                crate::weights::WEIGHTS_EXT
+            ))
+        });
+        std::thread::scope(|scope| -> Result<()> {
+            let jobs: Vec<_> = plan
+                .horizons
+                .iter()
+                .map(|&k| {
+                    let name = format!("{}{}", crate::weights::forecaster_name(k), plan.suffix);
+                    let mut o = options(Stage::Forecast {
+                        k,
+                        oracle: oracle.clone(),
+                    });
+                    o.pose_source = pose_source;
+                    let bar = progress(&name);
+                    scope.spawn(move || {
+                        train(&plan.data, &plan.out, &name, &o, &bar)
+                            .map(|checkpoint| Trained { name, checkpoint })
+                    })
+                })
+                .collect();
+            for j in jobs {
+                trained.push(
+                    j.join()
+                        .map_err(|_| anyhow::anyhow!("training thread panicked"))??,
+                );
+            }
+            Ok(())
+        })?;
+    }
+    Ok(trained)
+}

@@ -1,0 +1,298 @@
+//! Where trained networks live and what their files are called: a folder of
+//! `NAME.safetensors` (the weights) + `NAME.json` ([`Checkpoint`]: config and training
+//! options), or the default set shipped in `models/`, compiled into the library so that an
+//! installed `defnet` runs from any folder.
+//!
+//! Names: the Oracle is [`ORACLE`]; the forecaster of horizon k is [`forecaster_name`]`(k)`,
+//! optionally followed by an ablation suffix (`defnet_k5_noflow`).
+
+use crate::train::Checkpoint;
+use anyhow::{bail, Context, Result};
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use tch::{nn, Tensor};
+
+/// Name of the Oracle (the depth network of the current frame).
+pub const ORACLE: &str = "oracle";
+/// Prefix of the forecasters' names.
+const FORECASTER_PREFIX: &str = "defnet_k";
+/// Extension of the weights.
+pub const WEIGHTS_EXT: &str = "safetensors";
+/// Extension of the [`Checkpoint`] saved beside them.
+pub const CONFIG_EXT: &str = "json";
+
+/// Name of the forecaster of horizon `k` (frames): `defnet_k{k}`.
+pub fn forecaster_name(k: usize) -> String {
+    format!("{FORECASTER_PREFIX}{k}")
+}
+
+/// The horizon of a forecaster's name (`defnet_k5`, `defnet_k5_noflow` -> 5).
+pub fn horizon_of(name: &str) -> Option<usize> {
+    let digits: String = name
+        .strip_prefix(FORECASTER_PREFIX)?
+        .chars()
+        .take_while(|c| c.is_ascii_digit())
+        .collect();
+    digits.parse().ok()
+}
+
+/// The shipped default networks (`models/` when the library was built).
+const BUILTIN: &[(&str, &[u8])] = &[
+    (
+        "oracle.safetensors",
+        include_bytes!("../../../../models/oracle.safetensors"),
+    ),
+    (
+        "oracle.json",
+        include_bytes!("../../../../models/oracle.json"),
+    ),
+    (
+        "defnet_k5.safetensors",
+        include_bytes!("../../../../models/defnet_k5.safetensors"),
+    ),
+    (
+        "defnet_k5.json",
+        include_bytes!("../../../../models/defnet_k5.json"),
+    ),
+    (
+        "defnet_k10.safetensors",
+        include_bytes!("../../../../models/defnet_k10.safetensors"),
+    ),
+    (
+        "defnet_k10.json",
+        include_bytes!("../../../../models/defnet_k10.json"),
+    ),
+];
+
+/// A set of trained networks.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum WeightSet {
+    /// The shipped defaults, compiled in.
+    Builtin,
+    /// A folder of `NAME.safetensors` + `NAME.json`.
+    Folder(PathBuf),
+}
+
+impl WeightSet {
+    /// The network `name` of this set.
+    pub fn file(&self, name: &str) -> WeightFile {
+        WeightFile {
+            set: self.clone(),
+            name: name.to_string(),
+        }
+    }
+
+    /// The Oracle of this set.
+    pub fn oracle(&self) -> WeightFile {
+        self.file(ORACLE)
+    }
+
+    /// The forecaster of horizon `k` of this set.
+    pub fn forecaster(&self, k: usize) -> WeightFile {
+        self.file(&forecaster_name(k))
+    }
+
+    /// Every forecaster of the set (ablations included), sorted by name.
+    pub fn forecasters(&self) -> Result<Vec<WeightFile>> {
+        let mut names: Vec<String> = match self {
+            WeightSet::Builtin => BUILTIN
+                .iter()
+                .map(|(f, _)| f.to_string())
+                .collect::<Vec<_>>(),
+            WeightSet::Folder(dir) => std::fs::read_dir(dir)
+                .with_context(|| format!("reading {}", dir.display()))?
+                .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+                .collect::<Vec<_>>(),
+        }
+        .into_iter()
+        .filter_map(|f| {
+            f.strip_suffix(&format!(".{WEIGHTS_EXT}"))
+                .filter(|n| horizon_of(n).is_some())
+                .map(str::to_string)
+        })
+        .collect();
+        names.sort();
+        Ok(names.iter().map(|n| self.file(n)).collect())
+    }
+
+    fn read(&self, file: &str) -> Result<Cow<'static, [u8]>> {
+        match self {
+            WeightSet::Builtin => BUILTIN
+                .iter()
+                .find(|(f, _)| *f == file)
+                .map(|(_, b)| Cow::Borrowed(*b))
+                .with_context(|| {
+                    format!("no built-in {file} (built-in: oracle, defnet_k5, defnet_k10)")
+                }),
+            WeightSet::Folder(dir) => {
+                let p = dir.join(file);
+                Ok(Cow::Owned(
+                    std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?,
+                ))
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for WeightSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WeightSet::Builtin => write!(f, "the built-in weights"),
+            WeightSet::Folder(d) => write!(f, "{}", d.display()),
+        }
+    }
+}
+
+/// One network of a [`WeightSet`]: `NAME.safetensors` and `NAME.json`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WeightFile {
+    pub set: WeightSet,
+    /// `oracle`, `defnet_k5`...
+    pub name: String,
+}
+
+impl WeightFile {
+    /// The bytes of `NAME.safetensors`.
+    pub fn weights(&self) -> Result<Cow<'static, [u8]>> {
+        self.set.read(&format!("{}.{WEIGHTS_EXT}", self.name))
+    }
+
+    /// `NAME.json`.
+    pub fn checkpoint(&self) -> Result<Checkpoint> {
+        let bytes = self.set.read(&format!("{}.{CONFIG_EXT}", self.name))?;
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing the config of {self}"))
+    }
+
+    /// Copies the weights into every variable of `vs`, which must all be in the file (extra
+    /// tensors in the file are ignored).
+    pub fn load_into(&self, vs: &mut nn::VarStore) -> Result<()> {
+        let bytes = self.weights()?;
+        load_safetensors(vs, &bytes).with_context(|| format!("loading {self}"))
+    }
+}
+
+impl std::fmt::Display for WeightFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.set {
+            WeightSet::Builtin => write!(f, "built-in {}", self.name),
+            WeightSet::Folder(d) => write!(
+                f,
+                "{}",
+                d.join(format!("{}.{WEIGHTS_EXT}", self.name)).display()
+            ),
+        }
+    }
+}
+
+/// `dir/NAME.safetensors` (or `dir/NAME`, any extension) as a weight file.
+impl From<&Path> for WeightFile {
+    fn from(p: &Path) -> Self {
+        let dir = p.parent().map(Path::to_path_buf).unwrap_or_default();
+        let name = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        WeightSet::Folder(dir).file(&name)
+    }
+}
+
+impl From<&PathBuf> for WeightFile {
+    fn from(p: &PathBuf) -> Self {
+        p.as_path().into()
+    }
+}
+
+impl From<PathBuf> for WeightFile {
+    fn from(p: PathBuf) -> Self {
+        p.as_path().into()
+    }
+}
+
+impl From<&WeightFile> for WeightFile {
+    fn from(w: &WeightFile) -> Self {
+        w.clone()
+    }
+}
+
+/// What `VarStore::load` does for a `.safetensors` file, from bytes: each variable takes the
+/// file's tensor of its name (and its precision).
+pub fn load_safetensors(vs: &mut nn::VarStore, bytes: &[u8]) -> Result<()> {
+    let st = safetensors::SafeTensors::deserialize(bytes).context("not a safetensors file")?;
+    let tensors: HashMap<String, Tensor> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| Ok((name, Tensor::try_from(view)?)))
+        .collect::<Result<_, tch::TchError>>()?;
+    for (name, mut var) in vs.variables() {
+        let Some(src) = tensors.get(&name) else {
+            bail!("variable {name} is not in the file");
+        };
+        tch::no_grad(|| -> Result<()> {
+            var.set_data(&var.to_kind(src.kind()));
+            var.f_copy_(&src.to_device(var.device()))
+                .with_context(|| format!("variable {name}"))?;
+            Ok(())
+        })?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_horizons() {
+        assert_eq!(forecaster_name(5), "defnet_k5");
+        assert_eq!(horizon_of("defnet_k10"), Some(10));
+        assert_eq!(horizon_of("defnet_k5_noflow"), Some(5));
+        assert_eq!(horizon_of("oracle"), None);
+        assert_eq!(horizon_of("defnet_kx"), None);
+    }
+
+    #[test]
+    fn builtin_set_is_the_shipped_folder() {
+        let shipped =
+            WeightSet::Folder(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../models"));
+        for f in [ORACLE.to_string(), forecaster_name(5), forecaster_name(10)] {
+            let (b, s) = (WeightSet::Builtin.file(&f), shipped.file(&f));
+            assert_eq!(b.weights().unwrap(), s.weights().unwrap(), "{f}");
+            assert_eq!(
+                b.checkpoint().unwrap().config,
+                s.checkpoint().unwrap().config,
+                "{f}"
+            );
+        }
+        let names: Vec<String> = WeightSet::Builtin
+            .forecasters()
+            .unwrap()
+            .into_iter()
+            .map(|w| w.name)
+            .collect();
+        assert_eq!(names, ["defnet_k10", "defnet_k5"]);
+        assert!(WeightSet::Builtin.file("nope").weights().is_err());
+    }
+
+    #[test]
+    fn bytes_load_as_var_store_load_does() {
+        let path =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../models/oracle.safetensors");
+        let cfg = WeightFile::from(&path).checkpoint().unwrap().config;
+        let mut a = nn::VarStore::new(tch::Device::Cpu);
+        let _oa = crate::nets::Oracle::new(&a.root(), &cfg);
+        a.load(&path).unwrap();
+        let mut b = nn::VarStore::new(tch::Device::Cpu);
+        let _ob = crate::nets::Oracle::new(&b.root(), &cfg);
+        WeightSet::Builtin.oracle().load_into(&mut b).unwrap();
+        let (va, vb) = (a.variables(), b.variables());
+        assert_eq!(va.len(), vb.len());
+        for (n, t) in &va {
+            assert!(t.equal(&vb[n]), "{n}");
+        }
+        let mut c = nn::VarStore::new(tch::Device::Cpu);
+        let _oc = crate::nets::Oracle::new(&c.root(), &cfg);
+        let err = load_safetensors(&mut c, b"not a file").unwrap_err();
+        assert!(format!("{err:#}").contains("safetensors"), "{err:#}");
+    }
+}
