@@ -5,6 +5,7 @@
 mod common;
 
 use common::{defnet, read_all, rosbag_tool};
+use defnet_msgs::topics;
 use serde_json::Value;
 use std::path::Path;
 
@@ -107,7 +108,7 @@ fn defnet_flow_adds_flow_close_to_the_exact_flow_that_independent_readers_read()
     let sample = common::repo().join("bags/sample");
     let dir = tempfile::tempdir().unwrap();
     let camera_only = dir.path().join("camera_only.mcap");
-    common::copy_without(&sample, &camera_only, &["/camera/flow"]);
+    common::copy_without(&sample, &camera_only, &[topics::FLOW]);
     let out = dir.path().join("with_flow.mcap");
     let o = common::run_ok(
         defnet()
@@ -123,13 +124,12 @@ fn defnet_flow_adds_flow_close_to_the_exact_flow_that_independent_readers_read()
     // flow: DIS medium measured 0.73 px at this size on held-out drives (README); zero flow
     // is 1.3 px. The bound leaves room for this one short drive.
     let exact: std::collections::BTreeMap<i64, _> =
-        images_of(&sample, "/camera/flow").into_iter().collect();
-    let occlusion: std::collections::BTreeMap<i64, _> =
-        images_of(&sample, "/camera/flow_occlusion")
-            .into_iter()
-            .collect();
+        images_of(&sample, topics::FLOW).into_iter().collect();
+    let occlusion: std::collections::BTreeMap<i64, _> = images_of(&sample, topics::FLOW_OCCLUSION)
+        .into_iter()
+        .collect();
     let (mut est, mut zero, mut n) = (0.0, 0.0, 0);
-    for (stamp, f) in images_of(&out, "/camera/flow") {
+    for (stamp, f) in images_of(&out, topics::FLOW) {
         let truth = exact[&stamp].to_f32(Encoding::F32C2).unwrap();
         let visible: Vec<bool> = occlusion[&stamp].data.iter().map(|&o| o == 0).collect();
         let e = f.to_f32(Encoding::F32C2).unwrap();
@@ -146,11 +146,11 @@ fn defnet_flow_adds_flow_close_to_the_exact_flow_that_independent_readers_read()
     );
 
     let r = rosbag_tool(&["summary", "--bag", out.to_str().unwrap()]);
-    for (topic, n) in [("/camera/flow", 69), ("/camera/image_raw", 70), ("/tf", 70)] {
+    for (topic, n) in [(topics::FLOW, 69), (topics::IMAGE, 70), (topics::TF, 70)] {
         assert_eq!(r["rosbags"][topic], n, "{r}");
         assert_eq!(r["mcap_ros2"][topic], n, "{r}");
     }
-    assert_eq!(r["types"]["/camera/flow"], "sensor_msgs/msg/Image");
+    assert_eq!(r["types"][topics::FLOW], "sensor_msgs/msg/Image");
 }
 
 #[test]
@@ -161,7 +161,7 @@ fn defnet_flow_of_a_bag_without_images_is_a_clear_error() {
     let all: Vec<String> = read_all(&sample)
         .iter()
         .map(|m| m.channel.topic.clone())
-        .filter(|t| t != "/tf")
+        .filter(|t| t != topics::TF)
         .collect();
     let drop: Vec<&str> = all.iter().map(String::as_str).collect();
     common::copy_without(&sample, &no_images, &drop);

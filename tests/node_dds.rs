@@ -5,6 +5,7 @@
 mod common;
 
 use common::{cyclone_uri, python, repo, NetNs};
+use defnet_msgs::topics;
 use defnet_node::replay::compare::{compare, Tolerance};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
@@ -256,7 +257,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     }
     assert_eq!(report["matched"]["bad_cdr"], true, "{}", report["matched"]);
     let r = &report["received"];
-    let diags = r["/diagnostics"].as_array().unwrap();
+    let diags = r[topics::DIAGNOSTICS].as_array().unwrap();
     let last = &diags.last().expect("diagnostics received")["values"];
     let num = |k: &str| -> i64 {
         last[k]
@@ -289,7 +290,10 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         .iter()
         .map(|s| s.as_i64().unwrap())
         .collect();
-    for (topic, k) in [("/defnet/forecast/k5", 5i64), ("/defnet/forecast/k10", 10)] {
+    for (topic, k) in [
+        (topics::forecast(5).as_str(), 5i64),
+        (topics::forecast(10).as_str(), 10),
+    ] {
         let f = r[topic].as_array().unwrap();
         assert_eq!(
             f.len() as i64,
@@ -318,8 +322,8 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
         }
     }
     assert_eq!(
-        r["/defnet/depth/k5"].as_array().unwrap().len(),
-        r["/defnet/forecast/k5"].as_array().unwrap().len()
+        r[topics::depth(5).as_str()].as_array().unwrap().len(),
+        r[topics::forecast(5).as_str()].as_array().unwrap().len()
     );
     // Every depth image has its camera_info: same stamp and frame, the intrinsics of the
     // 128x64 output (the bag's camera is 128x64 too).
@@ -331,21 +335,27 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
             .map(|m| m["stamp_ns"].as_i64().unwrap())
             .collect()
     };
-    let depth_stamps = stamps("/defnet/depth/k5");
+    let depth_stamps = stamps(topics::depth(5).as_str());
     assert!(!depth_stamps.is_empty());
-    assert_eq!(stamps("/defnet/depth/k5/camera_info"), depth_stamps);
+    assert_eq!(stamps(&topics::depth_camera_info(5)), depth_stamps);
     // The default output QoS is RELIABLE: a reliable reader (RViz2's default) matches and
     // receives the same images and camera_infos as the best-effort one, none failed.
-    assert_eq!(stamps("/defnet/depth/k5@reliable"), depth_stamps);
     assert_eq!(
-        stamps("/defnet/depth/k5/camera_info@reliable"),
+        stamps(&format!("{}@reliable", topics::depth(5))),
+        depth_stamps
+    );
+    assert_eq!(
+        stamps(&format!("{}@reliable", topics::depth_camera_info(5))),
         depth_stamps
     );
     assert_eq!(num("publish_failed"), 0, "{last}");
     // Point clouds, reliable and best effort, one per depth image: every point lies on the
     // depth image of its stamp (u = fx x / z + cx at a pixel whose depth is z), and every
     // valid pixel (finite, within 80 m) is a point.
-    for topic in ["/defnet/points/k5", "/defnet/points/k5@reliable"] {
+    for topic in [
+        topics::points(5).as_str(),
+        &format!("{}@reliable", topics::points(5)),
+    ] {
         assert_eq!(stamps(topic), depth_stamps, "{topic}");
         let clouds = r[topic].as_array().unwrap();
         let checked: Vec<&serde_json::Value> = clouds
@@ -367,7 +377,7 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     let bag_info = defnet_node::replay::load_frames(&repo().join("bags/sample"))
         .unwrap()
         .0;
-    for ci in r["/defnet/depth/k5/camera_info"].as_array().unwrap() {
+    for ci in r[&topics::depth_camera_info(5)].as_array().unwrap() {
         assert_eq!(ci["frame_id"], "camera_optical_frame");
         assert_eq!(
             (ci["width"].as_u64(), ci["height"].as_u64()),
@@ -422,7 +432,7 @@ fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), p
         let c = compare(
             rec,
             &golden,
-            &["/defnet/depth", "/defnet/forecast"],
+            &[topics::DEPTH_PREFIX, topics::FORECAST_PREFIX],
             Tolerance::default(),
         )
         .unwrap();
@@ -431,7 +441,7 @@ fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), p
         let depth = |bag: &std::path::Path| {
             defnet_bag::BagReader::open(bag)
                 .unwrap()
-                .messages(defnet_bag::MessageFilter::all().topics(["/defnet/depth/k5"]))
+                .messages(defnet_bag::MessageFilter::all().topics([topics::depth(5).as_str()]))
                 .map(|m| {
                     let img: defnet_msgs::sensor_msgs::Image = m.unwrap().decode().unwrap();
                     let v = img.to_f32(defnet_msgs::Encoding::F32C1).unwrap();
@@ -462,7 +472,7 @@ fn assert_matches_golden(rec: &std::path::Path, (frames, skipped): (i64, i64), p
 fn last_diagnostics(bag: &std::path::Path) -> BTreeMap<String, String> {
     let last: defnet_msgs::diagnostic_msgs::DiagnosticArray = defnet_bag::BagReader::open(bag)
         .unwrap()
-        .messages(defnet_bag::MessageFilter::all().topics(["/diagnostics"]))
+        .messages(defnet_bag::MessageFilter::all().topics([topics::DIAGNOSTICS]))
         .last()
         .expect("diagnostics recorded")
         .unwrap()
@@ -501,7 +511,7 @@ fn defnet_play_into_the_node_gives_the_replay_forecasts() {
         String::from_utf8_lossy(&out.stderr)
     );
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    for t in ["/camera/image_raw", "/camera/flow", "/camera/camera_info"] {
+    for t in [topics::IMAGE, topics::FLOW, topics::CAMERA_INFO] {
         assert_eq!(summary["published"][t], 70, "{summary}");
     }
     // 14 s of bag time at 40 Hz of wall time and half speed: about 280 clock messages.
@@ -518,7 +528,7 @@ fn defnet_play_into_the_node_gives_the_replay_forecasts() {
     let bag = defnet_bag::BagInfo::read(repo().join("bags/sample")).unwrap();
     let diag_stamps: Vec<i64> = defnet_bag::BagReader::open(&rec)
         .unwrap()
-        .messages(defnet_bag::MessageFilter::all().topics(["/diagnostics"]))
+        .messages(defnet_bag::MessageFilter::all().topics([topics::DIAGNOSTICS]))
         .map(|m| {
             let a: defnet_msgs::diagnostic_msgs::DiagnosticArray = m.unwrap().decode().unwrap();
             a.header.stamp.as_nanos()
@@ -561,7 +571,7 @@ fn use_sim_time_follows_clock_from_a_cyclone_peer() {
         .map(|s| s.as_i64().unwrap())
         .collect();
     let (first, last) = (images[0], *images.last().unwrap());
-    let diags = report["received"]["/diagnostics"].as_array().unwrap();
+    let diags = report["received"][topics::DIAGNOSTICS].as_array().unwrap();
     // Every report is stamped in the bag's time (the clock ran from 10 s before the first
     // frame), none in wall time nor at 0.
     let stamps: Vec<i64> = diags
@@ -697,17 +707,17 @@ fn camera_size_images_cross_dds_both_ways() {
     stop_node(&mut node, &log);
     let report = peer_report(&out);
     let r = &report["received"];
-    let v = &r["/diagnostics"].as_array().unwrap().last().unwrap()["values"];
+    let v = &r[topics::DIAGNOSTICS].as_array().unwrap().last().unwrap()["values"];
     let num = |k: &str| -> u64 { v[k].as_str().unwrap().parse().unwrap() };
     // Every frame reached the node, and every output reached the peer at camera size.
     assert_eq!(num("frames_in"), 20, "{v}");
     let published = num("forecasts_out") / 2;
     assert_eq!(published, 20 - 9 - num("skipped_behind"), "{v}");
     for topic in [
-        "/defnet/depth/k5",
-        "/defnet/depth/k5@reliable",
-        "/defnet/forecast/k5",
-        "/defnet/forecast/k10",
+        topics::depth(5).as_str(),
+        &format!("{}@reliable", topics::depth(5)),
+        topics::forecast(5).as_str(),
+        topics::forecast(10).as_str(),
     ] {
         let got = r[topic].as_array().unwrap();
         assert_eq!(got.len() as u64, published, "{topic}");
@@ -802,7 +812,7 @@ fn soak_two_minutes_at_10_hz() {
     // No forecast lost beyond the policy: every frame after the first window is forecast or
     // counted as skipped (the model fell behind), nothing else is dropped, and DDS delivered
     // what the node published.
-    let diags = report["received"]["/diagnostics"].as_array().unwrap();
+    let diags = report["received"][topics::DIAGNOSTICS].as_array().unwrap();
     let v = &diags.last().unwrap()["values"];
     let num = |k: &str| v[k].as_str().unwrap().parse::<u64>().unwrap();
     assert_eq!(num("frames_in"), sent, "{v}");
@@ -821,7 +831,10 @@ fn soak_two_minutes_at_10_hz() {
     let published = num("forecasts_out") / 2;
     // Best-effort readers of reliable writers (the forecast, which would have grown the
     // writer's memory without its resource limits) and a reliable reader of the depth.
-    for topic in ["/defnet/forecast/k5", "/defnet/depth/k5@reliable"] {
+    for topic in [
+        topics::forecast(5).as_str(),
+        &format!("{}@reliable", topics::depth(5)),
+    ] {
         let got = report["received"][topic].as_array().unwrap().len() as u64;
         assert!(
             got * 100 >= published * 99,

@@ -9,6 +9,7 @@ use defnet_bag::{BagReader, BagWriter, MessageFilter};
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
+use defnet_msgs::topics;
 use defnet_node::pipeline::diagnostics::Reason;
 use defnet_node::pipeline::params::NodeParams;
 use defnet_node::pipeline::queue::{process_batch, FrameQueue};
@@ -300,7 +301,7 @@ fn malformed_cdr_in_a_bag_is_skipped() {
             .entry(m.channel.topic.clone())
             .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
         let mut data = m.data.clone();
-        if m.channel.topic == "/camera/image_raw" {
+        if m.channel.topic == topics::IMAGE {
             images += 1;
             match images {
                 30 => data.truncate(40),                        // cut inside the header

@@ -8,6 +8,7 @@ use defnet_bag::{BagReader, BagWriter, MessageFilter};
 use defnet_model::scale::{fit_ground, GroundFitOptions};
 use defnet_msgs::image::Encoding;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
+use defnet_msgs::topics;
 use defnet_msgs::RosMessage;
 use defnet_node::pipeline::params::{NodeParams, OutputResolution, ScaleParam};
 use defnet_node::replay::compare::{compare, Tolerance};
@@ -29,7 +30,7 @@ fn counts(bag: &Path) -> BTreeMap<String, usize> {
     c
 }
 
-const PREFIXES: [&str; 2] = ["/defnet/depth", "/defnet/forecast"];
+const PREFIXES: [&str; 2] = [topics::DEPTH_PREFIX, topics::FORECAST_PREFIX];
 
 #[test]
 fn golden_replay_of_the_bundled_bag() {
@@ -61,16 +62,11 @@ fn golden_replay_of_the_bundled_bag() {
     assert!(stdout.contains("forecasts k5: 61, k10: 61"), "{stdout}");
     // The output holds every input topic plus the forecasts and diagnostics.
     let c = counts(&out);
-    for t in [
-        "/camera/image_raw",
-        "/camera/flow",
-        "/camera/depth_gt",
-        "/tf",
-    ] {
+    for t in [topics::IMAGE, topics::FLOW, topics::DEPTH_GT, topics::TF] {
         assert_eq!(c[t], 70, "{t}");
     }
-    assert_eq!(c["/defnet/forecast/k5"], 61);
-    assert!(c["/diagnostics"] >= 7);
+    assert_eq!(c[topics::forecast(5).as_str()], 61);
+    assert!(c[topics::DIAGNOSTICS] >= 7);
 }
 
 #[test]
@@ -81,7 +77,7 @@ fn camera_only_bag_replays_with_the_builtin_flow_against_its_golden() {
     common::copy_without(
         &repo().join("bags/sample"),
         &bag,
-        &["/camera/flow", "/camera/flow_occlusion"],
+        &[topics::FLOW, topics::FLOW_OCCLUSION],
     );
     let golden = "bags/golden/sample_builtin_flow_forecasts.mcap";
     let replay_of = |bag: &Path, out: &Path| {
@@ -114,7 +110,7 @@ fn camera_only_bag_replays_with_the_builtin_flow_against_its_golden() {
         "{stdout}"
     );
     assert!(stdout.contains("flow_restart 1"), "{stdout}");
-    assert_eq!(counts(&out)["/defnet/depth/k5"], 60);
+    assert_eq!(counts(&out)[topics::depth(5).as_str()], 60);
     // The bag with its flow topic gives the same forecasts: the built-in flow ignores it.
     let stdout = replay_of(&repo().join("bags/sample"), &dir.path().join("out2.mcap"));
     assert!(
@@ -139,7 +135,7 @@ fn compare_fails_on_a_changed_forecast() {
             .entry(m.channel.topic.clone())
             .or_insert_with(|| w.add_topic_like(&m.channel).unwrap());
         let mut data = m.data.clone();
-        if !done && m.channel.topic == "/defnet/depth/k10" {
+        if !done && m.channel.topic == topics::depth(10).as_str() {
             let mut img: Image = m.decode().unwrap();
             let mut v = img.to_f32(Encoding::F32C1).unwrap();
             v[1000] += 0.05;
@@ -159,10 +155,10 @@ fn compare_fails_on_a_changed_forecast() {
     w.finish().unwrap();
     let c = compare(&changed, &golden, &PREFIXES, Tolerance::default()).unwrap();
     assert!(!c.ok(), "{}", c.text());
-    let d = &c.topics["/defnet/depth/k10"];
+    let d = &c.topics[topics::depth(10).as_str()];
     assert_eq!(d.value_mismatches, 1);
     assert!((d.max_abs_diff - 0.05).abs() < 1e-3, "{}", d.max_abs_diff);
-    assert!(c.topics["/defnet/depth/k5"].ok());
+    assert!(c.topics[topics::depth(5).as_str()].ok());
     // And through the command line: a regression exits non-zero.
     let o = defnet()
         .current_dir(repo())
@@ -266,7 +262,7 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     let mut seen = 0;
     for m in BagReader::open(&out)
         .unwrap()
-        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+        .messages(MessageFilter::all().topics([topics::depth(5).as_str()]))
     {
         let img: Image = m.unwrap().decode().unwrap();
         assert_eq!(
@@ -291,10 +287,10 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
             .map(|m| m.unwrap().decode().unwrap())
             .collect()
     };
-    let camera = &info_of(&bag, "/camera/camera_info")[0];
+    let camera = &info_of(&bag, topics::CAMERA_INFO)[0];
     let depth_stamps: Vec<i64> = BagReader::open(&out)
         .unwrap()
-        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+        .messages(MessageFilter::all().topics([topics::depth(5).as_str()]))
         .map(|m| {
             m.unwrap()
                 .decode::<Image>()
@@ -304,7 +300,7 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
                 .as_nanos()
         })
         .collect();
-    let infos = info_of(&out, "/defnet/depth/k5/camera_info");
+    let infos = info_of(&out, &topics::depth_camera_info(5));
     let info_stamps: Vec<i64> = infos.iter().map(|i| i.header.stamp.as_nanos()).collect();
     assert_eq!(info_stamps, depth_stamps);
     for i in &infos {
@@ -316,12 +312,12 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     // the even grid whose depth is its z, and every such pixel within 80 m is a point.
     let depths: Vec<Image> = BagReader::open(&out)
         .unwrap()
-        .messages(MessageFilter::all().topics(["/defnet/depth/k5"]))
+        .messages(MessageFilter::all().topics([topics::depth(5).as_str()]))
         .map(|m| m.unwrap().decode().unwrap())
         .collect();
     let clouds: Vec<PointCloud2> = BagReader::open(&out)
         .unwrap()
-        .messages(MessageFilter::all().topics(["/defnet/points/k5"]))
+        .messages(MessageFilter::all().topics([topics::points(5).as_str()]))
         .map(|m| m.unwrap().decode().unwrap())
         .collect();
     assert_eq!(clouds.len(), depths.len());
@@ -356,7 +352,7 @@ fn replay_takes_bags_of_other_sizes_and_intrinsics() {
     replay(&bag, &p, &opts).unwrap();
     let (fx, fy, cx, cy) = camera.intrinsics();
     let want = defnet_model::preprocess::rescale_intrinsics([fx, fy, cx, cy], (200, 96), (128, 64));
-    for i in info_of(&out_model, "/defnet/depth/k5/camera_info") {
+    for i in info_of(&out_model, &topics::depth_camera_info(5)) {
         assert_eq!((i.width, i.height), (128, 64));
         let (gx, gy, gcx, gcy) = i.intrinsics();
         for (g, w) in [gx, gy, gcx, gcy].iter().zip(want) {
@@ -387,20 +383,23 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     .unwrap();
     let r = rosbag_tool(&["summary", "--bag", out.to_str().unwrap()]);
     for (topic, n) in [
-        ("/defnet/forecast/k5", 61),
-        ("/defnet/depth/k10", 61),
+        (topics::forecast(5).as_str(), 61),
+        (topics::depth(10).as_str(), 61),
         ("/defnet/depth/k10/camera_info", 61),
-        ("/defnet/points/k10", 61),
-        ("/camera/image_raw", 70),
+        (topics::points(10).as_str(), 61),
+        (topics::IMAGE, 70),
     ] {
         assert_eq!(r["rosbags"][topic], n, "{r}");
         assert_eq!(r["mcap_ros2"][topic], n, "{r}");
     }
     for (topic, ty) in [
-        ("/defnet/forecast/k5", "defnet_msgs/msg/DepthForecast"),
-        ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
-        ("/defnet/depth/k5/camera_info", "sensor_msgs/msg/CameraInfo"),
-        ("/defnet/points/k5", "sensor_msgs/msg/PointCloud2"),
+        (
+            topics::forecast(5).as_str(),
+            "defnet_msgs/msg/DepthForecast",
+        ),
+        (topics::DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray"),
+        (&topics::depth_camera_info(5), "sensor_msgs/msg/CameraInfo"),
+        (topics::points(5).as_str(), "sensor_msgs/msg/PointCloud2"),
     ] {
         assert_eq!(r["types"][topic], ty, "{topic}");
     }
@@ -522,7 +521,7 @@ fn ground_plane_fit_recovers_the_camera_height() {
     let bag = repo().join("bags/sample");
     let reader = BagReader::open(&bag).unwrap();
     let info: CameraInfo = reader
-        .messages(MessageFilter::all().topics(["/camera/camera_info"]))
+        .messages(MessageFilter::all().topics([topics::CAMERA_INFO]))
         .next()
         .unwrap()
         .unwrap()
@@ -531,7 +530,7 @@ fn ground_plane_fit_recovers_the_camera_height() {
     let (fx, fy, cx, cy) = info.intrinsics();
     let mut heights = Vec::new();
     for m in reader
-        .messages(MessageFilter::all().topics(["/camera/depth_gt"]))
+        .messages(MessageFilter::all().topics([topics::DEPTH_GT]))
         .step_by(7)
     {
         let d: Image = m.unwrap().decode().unwrap();

@@ -7,6 +7,7 @@ mod common;
 
 use common::{defnet, repo};
 use defnet_bag::{BagError, BagReader, MessageFilter, ReaderLimits};
+use defnet_msgs::topics;
 use std::io::Read;
 use std::path::Path;
 
@@ -194,7 +195,7 @@ fn unchunked_bag(path: &Path, n: u64, payload: usize) {
         .add_schema(&ty.ros_name(), "ros2msg", ty.full_definition().as_bytes())
         .unwrap();
     let ch = w
-        .add_channel(schema, "/camera/image_raw", "cdr", &Default::default())
+        .add_channel(schema, topics::IMAGE, "cdr", &Default::default())
         .unwrap();
     let data = vec![7u8; payload];
     for i in 0..n {
@@ -268,7 +269,7 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
     type Make = Box<dyn Fn(i64) -> defnet_msgs::sensor_msgs::Image>;
     let cases: [(&str, Make); 3] = [
         (
-            "/camera/depth_gt",
+            topics::DEPTH_GT,
             Box::new(|t| {
                 let mut m = rgb(4, 4, t);
                 m.encoding = "32FC1".into();
@@ -278,7 +279,7 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
             }),
         ),
         (
-            "/camera/flow",
+            topics::FLOW,
             Box::new(|t| {
                 let mut m = rgb(8, 2, t);
                 m.encoding = Encoding::F32C2.as_str().into();
@@ -288,7 +289,7 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
             }),
         ),
         (
-            "/camera/flow_occlusion",
+            topics::FLOW_OCCLUSION,
             Box::new(|t| {
                 let mut m = rgb(8, 4, t);
                 m.encoding = "mono8".into();
@@ -302,15 +303,15 @@ fn contact_sheet_of_a_bag_with_mismatched_sizes_is_an_error_not_a_panic() {
         let bag = dir.path().join(format!("bad{i}.mcap"));
         let mut w = BagWriter::create(&bag).unwrap();
         let img = w
-            .add_topic("/camera/image_raw", &IMAGE, QosProfile::sensor_data())
+            .add_topic(topics::IMAGE, &IMAGE, QosProfile::sensor_data())
             .unwrap();
         let other = w
             .add_topic(topic, &IMAGE, QosProfile::sensor_data())
             .unwrap();
-        if *topic == "/camera/flow_occlusion" {
+        if *topic == topics::FLOW_OCCLUSION {
             // A good flow beside the bad mask, so the mask is read.
             let flow = w
-                .add_topic("/camera/flow", &IMAGE, QosProfile::sensor_data())
+                .add_topic(topics::FLOW, &IMAGE, QosProfile::sensor_data())
                 .unwrap();
             let mut f = rgb(8, 4, 1000);
             f.encoding = "32FC2".into();
@@ -881,7 +882,7 @@ fn messages_held_for_ordering_stay_within_the_chunk_budget() {
     .unwrap();
     let t = w
         .add_topic(
-            "/camera/image_raw",
+            topics::IMAGE,
             &defnet_msgs::sensor_msgs::IMAGE,
             QosProfile::sensor_data(),
         )

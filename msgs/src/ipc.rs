@@ -6,10 +6,38 @@
 //! [`DepthHeader`] and the depth as a `[f32]` slice (row-major, metres along the optical
 //! axis, NaN where unknown), and an event service of the same name that is notified after
 //! every sample so subscribers can sleep instead of polling.
+//!
+//! A planner on the node's host takes the k=5 forecasts without copying them out of shared
+//! memory (with the node's default `ipc.*` settings; the node need not be running yet):
+//!
+//! ```
+//! use defnet_msgs::ipc::{DepthSubscriber, ServiceConfig};
+//! use std::time::Duration;
+//!
+//! # fn main() -> Result<(), defnet_msgs::ipc::IpcError> {
+//! let sub = DepthSubscriber::new(5, &ServiceConfig::default())?;
+//! // Sleeps until the node notifies a sample (here: no node runs, so it times out).
+//! sub.wait(Duration::from_millis(20))?;
+//! let n = sub.drain(|header, depth| {
+//!     // depth: header.height x header.width metres, row-major; header.target_stamp_ns is
+//!     // the time the forecast is for.
+//!     assert_eq!(depth.len(), (header.width * header.height) as usize);
+//! })?;
+//! println!("{n} forecasts waiting");
+//! # Ok(())
+//! # }
+//! ```
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{NotifierCreateError, NotifierNotifyError};
+use iceoryx2::port::publisher::PublisherCreateError;
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::service_name::ServiceNameError;
 use std::time::Duration;
 
 /// Service name of horizon `k`.
@@ -40,8 +68,8 @@ pub struct DepthHeader {
     pub scale_mode: u32,
 }
 
-/// Settings both sides must agree on.
-#[derive(Debug, Clone, Copy)]
+/// Settings both sides must agree on; the defaults are the node's (`ipc.*`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServiceConfig {
     /// Samples each subscriber buffers; when full the oldest is overwritten.
     pub buffer: usize,
@@ -57,8 +85,48 @@ impl Default for ServiceConfig {
     }
 }
 
-/// The error type of this module.
-pub type IpcError = Box<dyn std::error::Error + Send + Sync>;
+/// What went wrong over iceoryx2, with the iceoryx2 error as its source.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("creating the iceoryx2 node")]
+    Node(#[from] NodeCreationFailure),
+    #[error("service name {name:?}")]
+    ServiceName {
+        name: String,
+        #[source]
+        source: ServiceNameError,
+    },
+    #[error("opening the depth service {service}: are the node's and this side's `ipc.*` settings (ServiceConfig) the same?")]
+    DepthService {
+        service: String,
+        #[source]
+        source: PublishSubscribeOpenOrCreateError,
+    },
+    #[error("opening the event service {service}")]
+    EventService {
+        service: String,
+        #[source]
+        source: EventOpenOrCreateError,
+    },
+    #[error("creating the subscriber")]
+    Subscriber(#[from] SubscriberCreateError),
+    #[error("creating the listener")]
+    Listener(#[from] ListenerCreateError),
+    #[error("receiving a sample")]
+    Receive(#[from] ReceiveError),
+    #[error("waiting for a notification")]
+    Wait(#[from] ListenerWaitError),
+    #[error("creating the publisher")]
+    Publisher(#[from] PublisherCreateError),
+    #[error("creating the notifier (one publishing node per host: is another defnet node running here?)")]
+    Notifier(#[from] NotifierCreateError),
+    #[error("loaning a sample")]
+    Loan(#[from] LoanError),
+    #[error("sending a sample")]
+    Send(#[from] SendError),
+    #[error("notifying the subscribers")]
+    Notify(#[from] NotifierNotifyError),
+}
 
 /// The publish-subscribe service of horizon `k`.
 pub type DepthService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<
@@ -75,7 +143,15 @@ pub fn open_services(
     k: usize,
     cfg: &ServiceConfig,
 ) -> Result<(DepthService, DepthEvents), IpcError> {
-    let name: ServiceName = service_name(k).as_str().try_into()?;
+    let service = service_name(k);
+    let name: ServiceName =
+        service
+            .as_str()
+            .try_into()
+            .map_err(|source| IpcError::ServiceName {
+                name: service.clone(),
+                source,
+            })?;
     let data = node
         .service_builder(&name)
         .publish_subscribe::<[f32]>()
@@ -85,13 +161,18 @@ pub fn open_services(
         .subscriber_max_buffer_size(cfg.buffer)
         .history_size(0)
         .enable_safe_overflow(true)
-        .open_or_create()?;
+        .open_or_create()
+        .map_err(|source| IpcError::DepthService {
+            service: service.clone(),
+            source,
+        })?;
     let events = node
         .service_builder(&name)
         .event()
         .max_notifiers(1)
         .max_listeners(cfg.max_subscribers)
-        .open_or_create()?;
+        .open_or_create()
+        .map_err(|source| IpcError::EventService { service, source })?;
     Ok((data, events))
 }
 

@@ -23,8 +23,31 @@ pub const FORECAST_PREFIX: &str = "/defnet/forecast";
 /// Forecast point clouds (`sensor_msgs/PointCloud2`, float32 x, y, z in the camera's optical
 /// frame) on `<POINTS_PREFIX>/k<k>`, with `points.enabled`.
 pub const POINTS_PREFIX: &str = "/defnet/points";
+/// `<DEPTH_PREFIX>/k<k>`: the default depth topic of horizon `k` (frames).
+pub fn depth(k: usize) -> String {
+    format!("{DEPTH_PREFIX}/k{k}")
+}
+
+/// CameraInfo of [`depth`]`(k)`: `<depth topic>/camera_info`, as image_transport pairs them.
+pub fn depth_camera_info(k: usize) -> String {
+    format!("{}/camera_info", depth(k))
+}
+
+/// `<FORECAST_PREFIX>/k<k>`.
+pub fn forecast(k: usize) -> String {
+    format!("{FORECAST_PREFIX}/k{k}")
+}
+
+/// `<POINTS_PREFIX>/k<k>`.
+pub fn points(k: usize) -> String {
+    format!("{POINTS_PREFIX}/k{k}")
+}
+
 /// `diagnostic_msgs/DiagnosticArray`.
 pub const DIAGNOSTICS: &str = "/diagnostics";
+/// History depth of [`DIAGNOSTICS`] (reliable, keep last), as ROS 2's diagnostic_updater
+/// publishes it; whatever `qos.depth` says, reports are few and each one matters.
+pub const DIAGNOSTICS_DEPTH: usize = 10;
 
 /// Simulated time (`rosgraph_msgs/Clock`): `defnet play --clock` publishes it, the node
 /// follows it with `use_sim_time`.

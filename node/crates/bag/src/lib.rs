@@ -4,6 +4,45 @@
 //!
 //! A *bag* is either one `.mcap` file or a folder (rosbag2's layout) holding `metadata.yaml` and
 //! the `.mcap` files it lists.
+//!
+//! Read the camera images of the bundled drive, in log-time order:
+//!
+//! ```
+//! use defnet_bag::{BagReader, MessageFilter};
+//! use defnet_msgs::{sensor_msgs::Image, topics};
+//!
+//! # fn main() -> Result<(), defnet_bag::BagError> {
+//! # let bag = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../bags/sample");
+//! let reader = BagReader::open(bag)?;
+//! let mut frames = 0;
+//! for m in reader.messages(MessageFilter::all().topics([topics::IMAGE])) {
+//!     // A damaged chunk or a message of another type is an error, not a panic.
+//!     let image: Image = m?.decode()?;
+//!     assert_eq!((image.width, image.height, image.encoding.as_str()), (128, 64, "rgb8"));
+//!     frames += 1;
+//! }
+//! assert_eq!(frames, 70);
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! Write one:
+//!
+//! ```
+//! use defnet_bag::{BagReader, BagWriter, MessageFilter, QosProfile};
+//! use defnet_msgs::{diagnostic_msgs::DiagnosticArray, topics, RosMessage};
+//!
+//! # fn main() -> Result<(), defnet_bag::BagError> {
+//! # let dir = tempfile::tempdir().map_err(|e| defnet_bag::BagError::io("tmp", e))?;
+//! let path = dir.path().join("out.mcap");
+//! let mut w = BagWriter::create(&path)?;
+//! let topic = w.add_topic(topics::DIAGNOSTICS, DiagnosticArray::TYPE, QosProfile::reliable(10))?;
+//! w.write(topic, 1_000, &DiagnosticArray::default())?;
+//! w.finish()?;
+//! assert_eq!(BagReader::open(&path)?.messages(MessageFilter::all()).count(), 1);
+//! # Ok(())
+//! # }
+//! ```
 
 mod error;
 pub mod info;

@@ -697,7 +697,7 @@ pub fn evaluate(
                             .collect();
                         let out = net.net.forward(&rgb, &fl, h, w);
                         let depth = logit_to_depth(&out.logit, cfg.min_depth, cfg.max_depth);
-                        let label = if net.name == format!("defnet_k{k}") {
+                        let label = if net.name == crate::weights::forecaster_name(k) {
                             "defnet".to_string()
                         } else {
                             net.name.replace(&format!("_k{k}"), "")

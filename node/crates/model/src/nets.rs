@@ -43,7 +43,8 @@ fn up2(x: &Tensor) -> Tensor {
     x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None)
 }
 
-fn resize(x: &Tensor, h: i64, w: i64) -> Tensor {
+/// Bilinear resize of B x C x h0 x w0 to h x w.
+fn upsample_to(x: &Tensor, h: i64, w: i64) -> Tensor {
     x.upsample_bilinear2d([h, w], false, None, None)
 }
 
@@ -379,7 +380,7 @@ impl RgbForecaster {
                     Tensor::zeros([s[0], self.hidden[l], s[2], s[3]], (x.kind(), x.device()))
                 });
                 let x = match hidden.get(l + 1).and_then(|h| h.as_ref()) {
-                    Some(coarse) => Tensor::cat(&[&x, &resize(coarse, s[2], s[3])], 1),
+                    Some(coarse) => Tensor::cat(&[&x, &upsample_to(coarse, s[2], s[3])], 1),
                     None => x,
                 };
                 hidden[l] = Some(self.cells[l].step(&x, &h));
@@ -402,7 +403,7 @@ impl RgbForecaster {
         for l in (0..n).rev() {
             let s = last[l].size();
             let up = match &field {
-                Some(f) => resize(f, s[2], s[3]) * 2.0,
+                Some(f) => upsample_to(f, s[2], s[3]) * 2.0,
                 None => Tensor::zeros([s[0], 2, s[2], s[3]], (last[l].kind(), last[l].device())),
             };
             let h = h_of(l);
@@ -528,7 +529,7 @@ impl FlowDecoder {
         for l in (0..n).rev() {
             let s = forecast[l].size();
             let up = match &flow {
-                Some(f) => resize(f, s[2], s[3]) * 2.0,
+                Some(f) => upsample_to(f, s[2], s[3]) * 2.0,
                 None => Tensor::zeros(
                     [s[0], 2, s[2], s[3]],
                     (forecast[l].kind(), forecast[l].device()),
@@ -547,7 +548,7 @@ impl FlowDecoder {
             Tensor::zeros([1, 2, height, width], (Kind::Float, tch::Device::Cpu))
         });
         let scale = width as f64 / f.size()[3] as f64;
-        resize(&f, height, width) * scale
+        upsample_to(&f, height, width) * scale
     }
 }
 
@@ -572,7 +573,7 @@ pub struct DeFNet {
 }
 
 /// Intermediate outputs of a forecast.
-pub struct ForecastOutput {
+pub struct DeFNetOutput {
     /// Fused disparity logit at full resolution, B x 1 x H x W.
     pub logit: Tensor,
     /// Forecast flow, B x 2 x H x W (pixels).
@@ -621,12 +622,12 @@ impl DeFNet {
         flow: &[Vec<Tensor>],
         height: i64,
         width: i64,
-    ) -> ForecastOutput {
+    ) -> DeFNetOutput {
         let feats = self.rgb_forecaster.forward(rgb);
         let logit = self.depth_decoder.forward(&feats);
         if !self.use_flow {
             let s = logit.size();
-            return ForecastOutput {
+            return DeFNetOutput {
                 logit: logit.shallow_clone(),
                 flow: Tensor::zeros([s[0], 2, s[2], s[3]], (logit.kind(), logit.device())),
                 features: feats,
@@ -640,7 +641,7 @@ impl DeFNet {
             + self
                 .fusion
                 .forward(&Tensor::cat(&[standardise(&logit), standardise(&flow)], 1));
-        ForecastOutput {
+        DeFNetOutput {
             logit: fused,
             flow,
             features: feats,

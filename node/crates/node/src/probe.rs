@@ -4,7 +4,7 @@
 use crate::pipeline::params::NodeParams;
 use crate::ros::clock::wall_ns;
 use crate::ros::dds;
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use defnet_model::preprocess::rescale_intrinsics;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::image::Encoding;
@@ -115,7 +115,7 @@ fn probe_ipc(
         buffer: params.ipc.buffer,
         max_subscribers: params.ipc.max_subscribers,
     };
-    let sub = DepthSubscriber::new(k, &cfg).map_err(|e| anyhow!("iceoryx2: {e}"))?;
+    let sub = DepthSubscriber::new(k, &cfg).context("iceoryx2")?;
     let start = Instant::now();
     let mut ttc = TimeToCollision::default();
     let mut n = 0;
@@ -140,11 +140,10 @@ fn probe_ipc(
                 age_ms: (wall_ns() - h.source_stamp_ns) as f64 * 1e-6,
             });
         })
-        .map_err(|e| anyhow!("iceoryx2: {e}"))?;
+        .context("iceoryx2")?;
         if lines.is_empty() {
             // Sleep on the event service until the node publishes.
-            sub.wait(Duration::from_millis(100))
-                .map_err(|e| anyhow!("iceoryx2: {e}"))?;
+            sub.wait(Duration::from_millis(100)).context("iceoryx2")?;
         }
         for l in &lines {
             emit(l);

@@ -182,14 +182,13 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<NodeBenchReport> {
         };
         let k = opts.k;
         std::thread::spawn(move || -> Result<()> {
-            let sub = DepthSubscriber::new(k, &cfg).map_err(|e| anyhow!("iceoryx2: {e}"))?;
+            let sub = DepthSubscriber::new(k, &cfg).context("iceoryx2")?;
             while !stop.load(Ordering::SeqCst) {
                 let mut got = Vec::new();
                 sub.drain(|h, _| got.push((h.source_stamp_ns, wall_ns())))
-                    .map_err(|e| anyhow!("iceoryx2: {e}"))?;
+                    .context("iceoryx2")?;
                 if got.is_empty() {
-                    sub.wait(Duration::from_millis(50))
-                        .map_err(|e| anyhow!("iceoryx2: {e}"))?;
+                    sub.wait(Duration::from_millis(50)).context("iceoryx2")?;
                 }
                 if let Ok(mut a) = arr.lock() {
                     a.extend(got);

@@ -128,7 +128,7 @@ impl Backend {
             OutputResolution::Model => (mw as u32, mh as u32),
             OutputResolution::Camera => frame.camera_size,
         };
-        let k = rescale_intrinsics(frame.camera_intrinsics, frame.camera_size, (w, h));
+        let intrinsics = rescale_intrinsics(frame.camera_intrinsics, frame.camera_size, (w, h));
         let mut out = Vec::new();
         for f in self.forecaster.forecast_latest() {
             let mut depth = f.depth.to_device(Device::Cpu).to_kind(Kind::Float);
@@ -143,7 +143,7 @@ impl Backend {
                 let n = w as usize * h as usize;
                 let mut v = vec![0f32; n];
                 depth.copy_data(&mut v, n);
-                match camera_height_scale(&v, w as usize, h as usize, k, metres) {
+                match camera_height_scale(&v, w as usize, h as usize, intrinsics, metres) {
                     Some(s) => depth *= s,
                     None => {
                         dropped.push((
@@ -171,7 +171,7 @@ impl Backend {
                 depth,
                 width: w,
                 height: h,
-                intrinsics: k,
+                intrinsics,
                 scale_mode: self.scaling.mode(),
                 frame_id: frame.frame_id.clone(),
                 sequence: *seq,

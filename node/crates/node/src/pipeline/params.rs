@@ -188,10 +188,13 @@ pub struct IpcParams {
 
 impl Default for IpcParams {
     fn default() -> Self {
+        // What consumers open the services with unless told otherwise: iceoryx2 refuses a
+        // service whose settings differ.
+        let c = defnet_msgs::ipc::ServiceConfig::default();
         IpcParams {
             enabled: true,
-            buffer: 4,
-            max_subscribers: 8,
+            buffer: c.buffer,
+            max_subscribers: c.max_subscribers,
         }
     }
 }

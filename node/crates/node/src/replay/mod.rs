@@ -137,7 +137,7 @@ fn add_outputs(w: &mut BagWriter, p: &NodeParams) -> Result<OutputTopics> {
     let diagnostics = w.add_topic(
         &p.topics.diagnostics,
         DiagnosticArray::TYPE,
-        QosProfile::reliable(10),
+        QosProfile::reliable(topics::DIAGNOSTICS_DEPTH as u32),
     )?;
     Ok(OutputTopics {
         depth,

@@ -5,9 +5,11 @@
 #![forbid(unsafe_code)]
 
 use crate::pipeline::outputs::ForecastOutput;
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use defnet_bag::info::human_size as human;
-use defnet_msgs::ipc::{open_services, DepthEvents, DepthHeader, DepthService, ServiceConfig};
+use defnet_msgs::ipc::{
+    open_services, DepthEvents, DepthHeader, DepthService, IpcError, ServiceConfig,
+};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
@@ -46,17 +48,16 @@ impl IpcOutputs {
     pub fn new(horizons: &[usize], cfg: &ServiceConfig) -> Result<Self> {
         let node = NodeBuilder::new()
             .create::<ipc::Service>()
-            .map_err(|e| anyhow!("iceoryx2 node: {e:?}"))?;
+            .map_err(IpcError::from)?;
         let mut map = BTreeMap::new();
         for &k in horizons {
             let (data, events) =
-                open_services(&node, k, cfg).map_err(|e| anyhow!("iceoryx2 service k{k}: {e}"))?;
-            let notifier = events.notifier_builder().create().map_err(|e| {
-                anyhow!(
-                    "iceoryx2 notifier k{k}: {e:?} (one publishing node per host: is \
-                         another defnet node running here?)"
-                )
-            })?;
+                open_services(&node, k, cfg).with_context(|| format!("iceoryx2, horizon k{k}"))?;
+            let notifier = events
+                .notifier_builder()
+                .create()
+                .map_err(IpcError::from)
+                .with_context(|| format!("iceoryx2, horizon k{k}"))?;
             map.insert(
                 k,
                 Horizon {
@@ -109,7 +110,7 @@ impl IpcOutputs {
                     .initial_max_slice_len(n)
                     .allocation_strategy(AllocationStrategy::PowerOfTwo)
                     .create()
-                    .map_err(|e| format!("{e:?}")),
+                    .map_err(|e| format!("{:#}", anyhow::Error::from(IpcError::from(e)))),
             };
             match created {
                 Ok(p) => h.publisher = Some(p),
@@ -140,7 +141,8 @@ impl IpcOutputs {
             .ok_or_else(|| anyhow!("no publisher"))?;
         let mut sample = publisher
             .loan_slice_uninit(n)
-            .map_err(|e| anyhow!("iceoryx2 loan k{}: {e:?}", f.k))?;
+            .map_err(IpcError::from)
+            .with_context(|| format!("iceoryx2, horizon k{}", f.k))?;
         let [fx, fy, cx, cy] = f.intrinsics;
         *sample.user_header_mut() = DepthHeader {
             source_stamp_ns: f.source_stamp_ns,
@@ -162,10 +164,12 @@ impl IpcOutputs {
         f.copy_depth(sample.payload_mut());
         sample
             .send()
-            .map_err(|e| anyhow!("iceoryx2 send k{}: {e:?}", f.k))?;
+            .map_err(IpcError::from)
+            .with_context(|| format!("iceoryx2, horizon k{}", f.k))?;
         h.notifier
             .notify()
-            .map_err(|e| anyhow!("iceoryx2 notify k{}: {e:?}", f.k))?;
+            .map_err(IpcError::from)
+            .with_context(|| format!("iceoryx2, horizon k{}", f.k))?;
         Ok(())
     }
 }

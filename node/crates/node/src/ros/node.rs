@@ -21,7 +21,6 @@ use defnet_msgs::ipc::ServiceConfig;
 use defnet_msgs::rosgraph_msgs::Clock;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::topics;
-use defnet_msgs::RosMessage;
 use futures::StreamExt;
 use ros2_client::{Publisher, Subscription};
 use std::collections::BTreeMap;
@@ -185,7 +184,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
     } else {
         None
     };
-    let diag_qos = dds::qos(QosParam::Reliable, 10);
+    let diag_qos = dds::qos(QosParam::Reliable, topics::DIAGNOSTICS_DEPTH);
     let td = dds::output_topic::<DiagnosticArray>(&ctx, &node, &p.topics.diagnostics, &diag_qos)?;
     let diag_pub: Arc<Publisher<DiagnosticArray>> = node
         .create_publisher(&td, Some(diag_qos))
@@ -446,7 +445,12 @@ fn send_diagnostics(
     topic: &str,
 ) {
     if let Some(rec) = rec {
-        rec.send(topic, BagQos::reliable(10), now_ns(), &report);
+        rec.send(
+            topic,
+            BagQos::reliable(topics::DIAGNOSTICS_DEPTH as u32),
+            now_ns(),
+            &report,
+        );
     }
     if let Err(e) = publisher.publish(report) {
         tracing::warn!("publishing diagnostics: {e:?}");
@@ -578,14 +582,4 @@ fn model_thread(
             lock(&shared.diag).forecast_out(f.received.elapsed().as_secs_f64());
         }
     }
-}
-
-/// Types whose schema the node uses, for `--print-params` style listings and tests.
-pub fn message_types() -> [&'static defnet_msgs::MessageType; 4] {
-    [
-        Image::TYPE,
-        CameraInfo::TYPE,
-        DepthForecast::TYPE,
-        DiagnosticArray::TYPE,
-    ]
 }
