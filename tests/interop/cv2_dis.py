@@ -7,7 +7,7 @@
 Prints one markdown row per preset and working width, in `defnet bench flow`'s columns
 (EPE over visible pixels, EPE over visible pixels of moving vehicles, ms per frame on one
 thread), or the rows as JSON with --json. The file format is documented in
-node/src/bench/flow.rs (`dump`).
+node/crates/node/src/bench/flow.rs (`dump`).
 """
 
 import argparse
