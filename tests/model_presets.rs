@@ -113,7 +113,7 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         height: 32,
         fps: 10.0,
         frames: 24,
-        camera_height: 1.65,
+        camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
         stops: true,
     };
     let bag = dir.path().join("drive");

@@ -18,7 +18,7 @@ const TINY: SynthParams = SynthParams {
     height: 32,
     fps: 10.0,
     frames: 24,
-    camera_height: 1.65,
+    camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
     stops: true,
 };
 

@@ -557,7 +557,10 @@ fn ground_plane_fit_recovers_the_camera_height() {
         assert!((f2.height - fit.height * 0.5).abs() < 1e-3 * fit.height);
     }
     for h in &heights {
-        assert!((h - 1.65).abs() < 0.1, "{heights:?}");
+        assert!(
+            (h - defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M).abs() < 0.1,
+            "{heights:?}"
+        );
     }
     // No ground: a wall everywhere.
     let wall = vec![5.0f32; 128 * 64];

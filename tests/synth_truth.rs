@@ -164,7 +164,7 @@ fn depth_of_a_known_wall_and_ground_is_exact() {
             UnitQuaternion::identity(),
         ),
     );
-    let ego = EgoDrive::stationary(0.0, 0.0, 1.65);
+    let ego = EgoDrive::stationary(0.0, 0.0, defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M);
     let camera = Camera::kitti_like(128, 64);
     let scene = Scene {
         world: &world,
@@ -182,7 +182,8 @@ fn depth_of_a_known_wall_and_ground_is_exact() {
                 wall_px += 1;
             }
             HitKind::Ground => {
-                let expected = 1.65 * camera.fy / (v - camera.cy);
+                let expected =
+                    defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M * camera.fy / (v - camera.cy);
                 assert!(
                     ((d - expected) / expected).abs() < 1e-6,
                     "ground depth {d} vs {expected}"

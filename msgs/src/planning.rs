@@ -153,7 +153,7 @@ mod tests {
         let mut depth = vec![f32::INFINITY; w * h];
         for v in 16..h {
             for u in 0..w {
-                depth[v * w + u] = (32.0 * 1.65 / (v as f64 - 15.5)) as f32;
+                depth[v * w + u] = (32.0 * DEFAULT_CAMERA_HEIGHT_M / (v as f64 - 15.5)) as f32;
             }
         }
         assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Ok(None));

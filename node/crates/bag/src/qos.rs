@@ -51,6 +51,11 @@ impl QosProfile {
         QosProfile::new(5, "best_effort", "volatile")
     }
 
+    /// Best effort, keep last `depth`, volatile: the sensor-data profile at another depth.
+    pub fn best_effort(depth: u32) -> Self {
+        QosProfile::new(depth, "best_effort", "volatile")
+    }
+
     /// Reliable, keep last `depth`, volatile (the ROS 2 default profile has depth 10).
     pub fn reliable(depth: u32) -> Self {
         QosProfile::new(depth, "reliable", "volatile")

@@ -170,7 +170,13 @@ mod tests {
 
     #[test]
     fn drive_stops_and_restarts() {
-        let d = EgoDrive::generate(4, 20.0, -1.6, 1.65, true);
+        let d = EgoDrive::generate(
+            4,
+            20.0,
+            -1.6,
+            defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
+            true,
+        );
         let speeds: Vec<f64> = (0..200).map(|i| d.speed(i as f64 * 0.1)).collect();
         assert!(speeds.iter().any(|&v| v < 1e-6), "never stopped");
         let first_stop = speeds.iter().position(|&v| v < 1e-6).unwrap();

@@ -55,13 +55,13 @@ pub enum QosParam {
 }
 
 impl QosParam {
-    /// The QoS profile a bag records for topics of this kind (`offered_qos_profiles`).
+    /// The QoS profile a bag records for topics of this kind (`offered_qos_profiles`): the
+    /// one the node offers or subscribes with, `depth` included.
     pub fn bag_profile(self, depth: usize) -> defnet_bag::QosProfile {
+        let depth = u32::try_from(depth).unwrap_or(u32::MAX);
         match self {
-            QosParam::SensorData => defnet_bag::QosProfile::sensor_data(),
-            QosParam::Reliable => {
-                defnet_bag::QosProfile::reliable(u32::try_from(depth).unwrap_or(u32::MAX))
-            }
+            QosParam::SensorData => defnet_bag::QosProfile::best_effort(depth),
+            QosParam::Reliable => defnet_bag::QosProfile::reliable(depth),
         }
     }
 }
@@ -597,4 +597,51 @@ fn expand_dotted(v: serde_yaml_ng::Value) -> Result<serde_yaml_ng::Value> {
         cur.insert(Value::String(last.into()), v);
     }
     Ok(Value::Mapping(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recorded_qos_is_the_offered_one_depth_included() {
+        for (q, reliability) in [
+            (QosParam::SensorData, "best_effort"),
+            (QosParam::Reliable, "reliable"),
+        ] {
+            let b = q.bag_profile(12);
+            assert_eq!((b.depth, b.reliability.as_str()), (12, reliability));
+        }
+    }
+
+    #[test]
+    fn relative_weights_are_taken_from_the_params_files_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |weights: &str| {
+            let f = dir.path().join("p.yaml");
+            std::fs::write(
+                &f,
+                format!("defnet:\n  ros__parameters:\n    weights: {weights}\n"),
+            )
+            .unwrap();
+            NodeParams::from_file(&f).unwrap()
+        };
+        assert_eq!(
+            file("mine").weight_set(),
+            WeightSet::Folder(dir.path().join("mine"))
+        );
+        assert_eq!(
+            file("/abs/w").weight_set(),
+            WeightSet::Folder("/abs/w".into())
+        );
+        assert_eq!(file("builtin").weight_set(), WeightSet::Builtin);
+        assert_eq!(NodeParams::default().weight_set(), WeightSet::Builtin);
+        // The shipped files compiled in parse, with the built-in weights.
+        for text in [shipped::LIVE, shipped::REPLAY] {
+            assert_eq!(
+                NodeParams::from_yaml(text).unwrap().weight_set(),
+                WeightSet::Builtin
+            );
+        }
+    }
 }

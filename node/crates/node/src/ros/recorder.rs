@@ -196,7 +196,14 @@ mod tests {
         let len = msg.to_cdr().unwrap().len() as u64;
         let t = std::time::Instant::now();
         let sent: Vec<bool> = (0..50)
-            .map(|i| tx.send("/camera/image_raw", QosProfile::sensor_data(), i, &msg))
+            .map(|i| {
+                tx.send(
+                    defnet_msgs::topics::IMAGE,
+                    QosProfile::sensor_data(),
+                    i,
+                    &msg,
+                )
+            })
             .collect();
         assert!(t.elapsed().as_secs() < 5, "a sender blocked");
         let fit = ((1u64 << 20) / len) as usize;
@@ -209,8 +216,18 @@ mod tests {
         tx.budget
             .queued
             .fetch_sub(r.cdr.len() as u64, Ordering::SeqCst);
-        assert!(tx.send("/camera/image_raw", QosProfile::sensor_data(), 99, &msg));
-        assert!(!tx.send("/camera/image_raw", QosProfile::sensor_data(), 100, &msg));
+        assert!(tx.send(
+            defnet_msgs::topics::IMAGE,
+            QosProfile::sensor_data(),
+            99,
+            &msg
+        ));
+        assert!(!tx.send(
+            defnet_msgs::topics::IMAGE,
+            QosProfile::sensor_data(),
+            100,
+            &msg
+        ));
         assert_eq!(tx.dropped(), (51 - fit) as u64);
         // A big message alone over the budget is dropped, small ones still go.
         let (tx, _rx, _) = queue(1000);
