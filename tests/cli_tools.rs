@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{defnet, read_all, rosbag_tool};
+use common::{defnet, read_all, rosbag_tool, run_ok};
 use defnet_msgs::topics;
 use serde_json::Value;
 use std::path::Path;
@@ -69,12 +69,7 @@ fn bundled_sample_bag_is_what_its_command_regenerates() {
     let dir = tempfile::tempdir().unwrap();
     let fresh = dir.path().join("sample");
     args[out_at] = fresh.to_string_lossy().into_owned();
-    let out = defnet().args(&args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_ok(defnet().args(&args));
     let bundled = read_all(&common::repo().join("bags/sample"));
     let regenerated = read_all(&fresh);
     assert_eq!(bundled.len(), regenerated.len());
@@ -110,7 +105,7 @@ fn defnet_flow_adds_flow_close_to_the_exact_flow_that_independent_readers_read()
     let camera_only = dir.path().join("camera_only.mcap");
     common::copy_without(&sample, &camera_only, &[topics::FLOW]);
     let out = dir.path().join("with_flow.mcap");
-    let o = common::run_ok(
+    let o = run_ok(
         defnet()
             .arg("flow")
             .arg(&camera_only)
@@ -186,7 +181,7 @@ fn builtin_dis_is_as_accurate_as_pythons_cv2_on_the_same_image_pairs() {
     // Debian's OpenCV 4.6, scored by two separate scripts on identical images.
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("ours.json");
-    common::run_ok(
+    run_ok(
         defnet()
             .args([
                 "bench",
@@ -247,17 +242,12 @@ fn builtin_dis_is_as_accurate_as_pythons_cv2_on_the_same_image_pairs() {
 fn synth_and_contact_sheet_commands() {
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("drive");
-    let out = defnet()
-        .args([
-            "synth", "--width", "64", "--height", "32", "--frames", "5", "--seed", "3", "--out",
-        ])
-        .arg(&bag)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        defnet()
+            .args([
+                "synth", "--width", "64", "--height", "32", "--frames", "5", "--seed", "3", "--out",
+            ])
+            .arg(&bag),
     );
     let info = defnet().args(["bag", "info"]).arg(&bag).output().unwrap();
     let text = String::from_utf8(info.stdout).unwrap();
@@ -266,17 +256,12 @@ fn synth_and_contact_sheet_commands() {
         "{text}"
     );
     let png = dir.path().join("sheet.png");
-    let out = defnet()
-        .args(["bag", "contact-sheet"])
-        .arg(&bag)
-        .args(["--frames", "3", "--out"])
-        .arg(&png)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        defnet()
+            .args(["bag", "contact-sheet"])
+            .arg(&bag)
+            .args(["--frames", "3", "--out"])
+            .arg(&png),
     );
     let sheet = image::open(&png).unwrap();
     assert_eq!((sheet.width(), sheet.height()), (64 * 3, 32 * 3));
