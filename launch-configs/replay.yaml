@@ -1,6 +1,7 @@
 # defnet replaying bags (`defnet replay BAG --params launch-configs/replay.yaml --out OUT.mcap`,
 # or `defnet node` fed by `ros2 bag play`): the shipped weights, CPU, model-size outputs.
-# Every key is optional; `defnet node --print-params` lists them all with their defaults.
+# Every key is optional; `defnet node --params FILE --print-params` lists them all, defaults
+# filled in. Built into the binary as `defnet replay`'s default params.
 defnet:
   ros__parameters:
     weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file

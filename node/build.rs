@@ -1,8 +1,13 @@
-//! Links the binaries of this crate against the project's libtorch so they run without
-//! LD_LIBRARY_PATH, and with the `cuda` feature keeps `libtorch_cuda` linked.
+//! The build script of every crate that links libtorch (`defnet`, and through
+//! `build = "../../build.rs"` `defnet-model` and `defnet-node`): links their binaries and tests
+//! against the project's libtorch so they run without LD_LIBRARY_PATH, and with the `cuda`
+//! feature keeps `libtorch_cuda` linked.
 
 fn main() {
-    println!("cargo:rerun-if-changed=build.rs");
+    // Not `rerun-if-changed=build.rs`: for the crates that share this file from another
+    // folder that path does not exist, and cargo would then rerun it (and rebuild the crate)
+    // on every build. Changes to this file itself rebuild it anyway.
+    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     // Exported by torch-sys (`links = "tch"`) to crates that depend on it directly.
     let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report its libtorch lib dir; binaries need LD_LIBRARY_PATH");

@@ -77,10 +77,7 @@ fn replay_from_another_folder_takes_the_weights_beside_its_params_file() {
         "{stdout}"
     );
     assert!(elsewhere.join("out.mcap").exists());
-    assert!(
-        stderr.contains("model loaded from ../conf/weights"),
-        "{stderr}"
-    );
+    assert!(stderr.contains("/elsewhere/../conf/weights"), "{stderr}");
 
     // A folder that is not there is named as the params file resolved it.
     std::fs::write(

@@ -418,7 +418,10 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     assert_matches_golden(&rec, (frames, skipped), num("forecasts_out") / 2);
     let info = defnet_bag::BagInfo::read(&rec).unwrap().to_string();
     assert!(
-        info.contains("/camera/image_raw | Type: sensor_msgs/msg/Image | Count: 70"),
+        info.contains(&format!(
+            "{} | Type: sensor_msgs/msg/Image | Count: 70",
+            topics::IMAGE
+        )),
         "{info}"
     );
 }

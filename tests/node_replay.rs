@@ -385,7 +385,7 @@ fn output_bags_are_read_by_rosbags_and_mcap_ros2() {
     for (topic, n) in [
         (topics::forecast(5).as_str(), 61),
         (topics::depth(10).as_str(), 61),
-        ("/defnet/depth/k10/camera_info", 61),
+        (topics::depth_camera_info(10).as_str(), 61),
         (topics::points(10).as_str(), 61),
         (topics::IMAGE, 70),
     ] {

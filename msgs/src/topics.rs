@@ -23,24 +23,35 @@ pub const FORECAST_PREFIX: &str = "/defnet/forecast";
 /// Forecast point clouds (`sensor_msgs/PointCloud2`, float32 x, y, z in the camera's optical
 /// frame) on `<POINTS_PREFIX>/k<k>`, with `points.enabled`.
 pub const POINTS_PREFIX: &str = "/defnet/points";
-/// `<DEPTH_PREFIX>/k<k>`: the default depth topic of horizon `k` (frames).
-pub fn depth(k: usize) -> String {
-    format!("{DEPTH_PREFIX}/k{k}")
+/// `<prefix>/k<k>`: the topic of horizon `k` (frames) under a per-horizon prefix.
+pub fn per_horizon(prefix: &str, k: usize) -> String {
+    format!("{prefix}/k{k}")
 }
 
-/// CameraInfo of [`depth`]`(k)`: `<depth topic>/camera_info`, as image_transport pairs them.
+/// `<image topic>/camera_info`: the CameraInfo beside an image topic, as image_transport pairs
+/// them.
+pub fn camera_info_of(image_topic: &str) -> String {
+    format!("{image_topic}/camera_info")
+}
+
+/// `<DEPTH_PREFIX>/k<k>`: the default depth topic of horizon `k` (frames).
+pub fn depth(k: usize) -> String {
+    per_horizon(DEPTH_PREFIX, k)
+}
+
+/// CameraInfo of [`depth`]`(k)`.
 pub fn depth_camera_info(k: usize) -> String {
-    format!("{}/camera_info", depth(k))
+    camera_info_of(&depth(k))
 }
 
 /// `<FORECAST_PREFIX>/k<k>`.
 pub fn forecast(k: usize) -> String {
-    format!("{FORECAST_PREFIX}/k{k}")
+    per_horizon(FORECAST_PREFIX, k)
 }
 
 /// `<POINTS_PREFIX>/k<k>`.
 pub fn points(k: usize) -> String {
-    format!("{POINTS_PREFIX}/k{k}")
+    per_horizon(POINTS_PREFIX, k)
 }
 
 /// `diagnostic_msgs/DiagnosticArray`.

@@ -373,7 +373,7 @@ struct ReplayArgs {
 }
 
 fn replay(args: ReplayArgs) -> Result<bool> {
-    use defnet_node::replay::{compare::Tolerance, replay_and_compare, ReplayOptions};
+    use defnet_node::replay::{compare::Tolerance, compare_outputs, replay, CheckedReplay};
     let params = load_params(args.params.as_deref(), shipped::REPLAY)?;
     if let Some(r) = args.rate {
         anyhow::ensure!(r > 0.0, "--rate must be > 0");
@@ -382,17 +382,26 @@ fn replay(args: ReplayArgs) -> Result<bool> {
         abs: args.tolerance,
         rel: args.rel_tolerance,
     };
-    let checked = replay_and_compare(
+    let summary = replay(
         &args.bag,
         &params,
-        &ReplayOptions {
+        &defnet_node::replay::ReplayOptions {
             out: args.out.clone(),
             rate: args.rate,
             outputs_only: args.outputs_only,
         },
-        args.compare.as_deref().map(|g| (g, tol)),
     )?;
-    print!("{}", checked.text());
+    print!("{}", summary.text());
+    let mut comparison = None;
+    if let Some(expected) = &args.compare {
+        let c = compare_outputs(&params, &args.out, expected, tol)?;
+        print!("{}", c.text());
+        comparison = Some(c);
+    }
+    let checked = CheckedReplay {
+        summary,
+        comparison,
+    };
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&checked)?)
             .with_context(|| format!("writing {}", path.display()))?;
@@ -624,17 +633,7 @@ fn train(args: TrainArgs) -> Result<()> {
         threads: args.threads,
         suffix: args.suffix.clone(),
     };
-    for t in tr::train_plan(&plan, &options, &bar)? {
-        let c = &t.checkpoint;
-        tracing::info!(
-            job = t.name,
-            steps = c.step,
-            seconds = format!("{:.0}", c.seconds),
-            samples_per_s = format!("{:.1}", c.samples_per_second),
-            loss = c.last_loss,
-            "trained"
-        );
-    }
+    tr::train_plan(&plan, &options, &bar)?;
     Ok(())
 }
 

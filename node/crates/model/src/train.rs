@@ -665,7 +665,7 @@ pub fn train(
     } else {
         &mut oracle_vs
     };
-    let weights_path = out.join(format!("{name}.safetensors"));
+    let weights_path = out.join(format!("{name}.{}", crate::weights::WEIGHTS_EXT));
     let mut first_step = 1;
     if opt.resume && weights_path.exists() {
         let c = load_checkpoint(&weights_path)?;
@@ -847,7 +847,7 @@ fn save(
         last_loss: loss,
     };
     std::fs::write(
-        path.with_extension("json"),
+        path.with_extension(crate::weights::CONFIG_EXT),
         serde_json::to_string_pretty(&c)?,
     )?;
     Ok(c)
@@ -890,6 +890,20 @@ pub struct Trained {
     pub checkpoint: Checkpoint,
 }
 
+impl Trained {
+    fn log(&self) {
+        let c = &self.checkpoint;
+        tracing::info!(
+            job = self.name,
+            steps = c.step,
+            seconds = format!("{:.0}", c.seconds),
+            samples_per_s = format!("{:.1}", c.samples_per_second),
+            loss = c.last_loss,
+            "trained"
+        );
+    }
+}
+
 /// Odometry when every training bag of `data` has /tf poses, the learned pose net otherwise.
 pub fn pose_source_of(data: &Path) -> Result<PoseSource> {
     let bags = crate::data::dataset_bags(data, "train")?;
@@ -906,8 +920,8 @@ pub fn pose_source_of(data: &Path) -> Result<PoseSource> {
 
 /// Runs `plan`: the Oracle first (two threads), then the forecasters side by side (one
 /// thread each: two single-threaded jobs use 2 cores better than one job with two).
-/// `options` gives each job its options (the stage and pose source are then set here);
-/// `progress` a bar for the job of that name.
+/// `options` gives each job its options for the stage it is called with (the pose source is
+/// then set here); `progress` a bar for the job of that name. Each job is logged as it ends.
 pub fn train_plan(
     plan: &TrainPlan,
     options: &(dyn Fn(Stage) -> TrainOptions + Sync),
@@ -936,10 +950,12 @@ pub fn train_plan(
         o.pose_source = pose_source;
         let name = crate::weights::ORACLE;
         let checkpoint = train(&plan.data, &plan.out, name, &o, &progress(name))?;
-        trained.push(Trained {
+        let t = Trained {
             name: name.into(),
             checkpoint,
-        });
+        };
+        t.log();
+        trained.push(t);
     }
     if plan.stages != Stages::Oracle {
         tch::set_num_threads(plan.threads.unwrap_or(1));

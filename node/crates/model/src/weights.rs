@@ -123,7 +123,8 @@ impl WeightSet {
                 .find(|(f, _)| *f == file)
                 .map(|(_, b)| Cow::Borrowed(*b))
                 .with_context(|| {
-                    format!("no built-in {file} (built-in: oracle, defnet_k5, defnet_k10)")
+                    let have: Vec<&str> = BUILTIN.iter().map(|(f, _)| *f).collect();
+                    format!("no built-in {file} (built-in: {})", have.join(", "))
                 }),
             WeightSet::Folder(dir) => {
                 let p = dir.join(file);

@@ -113,20 +113,20 @@ impl Default for TopicParams {
 impl TopicParams {
     /// Depth image topic of horizon `k`.
     pub fn depth(&self, k: usize) -> String {
-        format!("{}/k{k}", self.depth_prefix)
+        topics::per_horizon(&self.depth_prefix, k)
     }
     /// CameraInfo of the depth images of horizon `k`: `<depth topic>/camera_info`, as
     /// image_transport pairs them.
     pub fn depth_camera_info(&self, k: usize) -> String {
-        format!("{}/camera_info", self.depth(k))
+        topics::camera_info_of(&self.depth(k))
     }
     /// Point cloud topic of horizon `k`.
     pub fn points(&self, k: usize) -> String {
-        format!("{}/k{k}", self.points_prefix)
+        topics::per_horizon(&self.points_prefix, k)
     }
     /// DepthForecast topic of horizon `k`.
     pub fn forecast(&self, k: usize) -> String {
-        format!("{}/k{k}", self.forecast_prefix)
+        topics::per_horizon(&self.forecast_prefix, k)
     }
 }
 
@@ -444,7 +444,10 @@ impl NodeParams {
         let mut p =
             Self::from_yaml(&text).with_context(|| format!("params file {}", path.display()))?;
         if p.weight_set() != WeightSet::Builtin && p.weights.is_relative() {
-            p.weights = path.parent().unwrap_or(Path::new("")).join(&p.weights);
+            // Absolute, so that `--print-params` output loads the same folder from anywhere.
+            let joined = path.parent().unwrap_or(Path::new("")).join(&p.weights);
+            p.weights = std::path::absolute(&joined)
+                .with_context(|| format!("resolving weights: {}", joined.display()))?;
         }
         Ok(p)
     }
@@ -458,7 +461,7 @@ impl NodeParams {
 
     /// The networks `weights` names.
     pub fn weight_set(&self) -> WeightSet {
-        if self.weights == Path::new(BUILTIN_WEIGHTS) {
+        if self.weights.as_os_str() == BUILTIN_WEIGHTS {
             WeightSet::Builtin
         } else {
             WeightSet::Folder(self.weights.clone())
@@ -628,7 +631,11 @@ mod tests {
         };
         assert_eq!(
             file("mine").weight_set(),
-            WeightSet::Folder(dir.path().join("mine"))
+            WeightSet::Folder(std::path::absolute(dir.path().join("mine")).unwrap())
+        );
+        assert_eq!(
+            file("builtin/").weight_set(),
+            WeightSet::Folder(std::path::absolute(dir.path().join("builtin/")).unwrap())
         );
         assert_eq!(
             file("/abs/w").weight_set(),

@@ -386,38 +386,19 @@ impl CheckedReplay {
     pub fn ok(&self) -> bool {
         self.comparison.as_ref().is_none_or(|c| c.ok())
     }
-
-    /// The summary and the comparison, as `defnet replay` prints them.
-    pub fn text(&self) -> String {
-        let mut s = self.summary.text();
-        if let Some(c) = &self.comparison {
-            s += &c.text();
-        }
-        s
-    }
 }
 
-/// [`replay`], then, with `golden`, [`compare::compare`] of the depth and forecast topics of
-/// the output against it.
-pub fn replay_and_compare(
-    bag: &Path,
+/// [`compare::compare`] of the depth and forecast topics (as `params` names them) of a
+/// replay's output bag `out` against `expected`.
+pub fn compare_outputs(
     params: &NodeParams,
-    opts: &ReplayOptions,
-    golden: Option<(&Path, compare::Tolerance)>,
-) -> Result<CheckedReplay> {
-    let summary = replay(bag, params, opts)?;
-    let comparison = match golden {
-        None => None,
-        Some((expected, tol)) => {
-            let prefixes = [
-                params.topics.depth_prefix.as_str(),
-                params.topics.forecast_prefix.as_str(),
-            ];
-            Some(compare::compare(&opts.out, expected, &prefixes, tol)?)
-        }
-    };
-    Ok(CheckedReplay {
-        summary,
-        comparison,
-    })
+    out: &Path,
+    expected: &Path,
+    tol: compare::Tolerance,
+) -> Result<compare::Comparison> {
+    let prefixes = [
+        params.topics.depth_prefix.as_str(),
+        params.topics.forecast_prefix.as_str(),
+    ];
+    compare::compare(out, expected, &prefixes, tol)
 }
