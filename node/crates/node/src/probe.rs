@@ -8,7 +8,7 @@ use anyhow::{anyhow, Context, Result};
 use defnet_model::preprocess::rescale_intrinsics;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::image::Encoding;
-use defnet_msgs::ipc::{DepthSubscriber, ServiceConfig};
+use defnet_msgs::ipc::DepthSubscriber;
 use defnet_msgs::planning::{nearest_obstacle, Corridor, PlanningError, TimeToCollision};
 use defnet_msgs::sensor_msgs::CameraInfo;
 use futures::StreamExt;
@@ -111,10 +111,7 @@ fn probe_ipc(
     timeout: Option<Duration>,
     emit: &mut dyn FnMut(&ProbeLine),
 ) -> Result<usize> {
-    let cfg = ServiceConfig {
-        buffer: params.ipc.buffer,
-        max_subscribers: params.ipc.max_subscribers,
-    };
+    let cfg = params.ipc.service_config();
     let sub = DepthSubscriber::new(k, &cfg).context("iceoryx2")?;
     let start = Instant::now();
     let mut ttc = TimeToCollision::default();

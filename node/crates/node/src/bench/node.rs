@@ -13,7 +13,7 @@ use crate::ros::dds;
 use anyhow::{anyhow, bail, Context, Result};
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::DepthForecast;
-use defnet_msgs::ipc::{DepthSubscriber, ServiceConfig};
+use defnet_msgs::ipc::DepthSubscriber;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image};
 use futures::StreamExt;
 use std::path::PathBuf;
@@ -176,10 +176,7 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<NodeBenchReport> {
     let ipc_thread = {
         let (arr, stop) = (ipc_arrivals.clone(), stop.clone());
         // Must match the node's service settings, or iceoryx2 refuses to open the service.
-        let cfg = ServiceConfig {
-            buffer: params.ipc.buffer,
-            max_subscribers: params.ipc.max_subscribers,
-        };
+        let cfg = params.ipc.service_config();
         let k = opts.k;
         std::thread::spawn(move || -> Result<()> {
             let sub = DepthSubscriber::new(k, &cfg).context("iceoryx2")?;

@@ -199,6 +199,16 @@ impl Default for IpcParams {
     }
 }
 
+impl IpcParams {
+    /// The service settings that the node and its subscribers must open the services with.
+    pub fn service_config(&self) -> defnet_msgs::ipc::ServiceConfig {
+        defnet_msgs::ipc::ServiceConfig {
+            buffer: self.buffer,
+            max_subscribers: self.max_subscribers,
+        }
+    }
+}
+
 /// What the node does when the model thread fails (a panic, e.g. a libtorch error).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -17,7 +17,6 @@ use defnet_bag::QosProfile as BagQos;
 use defnet_msgs::builtin_interfaces::Time;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::diagnostic_msgs::DiagnosticArray;
-use defnet_msgs::ipc::ServiceConfig;
 use defnet_msgs::rosgraph_msgs::Clock;
 use defnet_msgs::sensor_msgs::{CameraInfo, Image, PointCloud2};
 use defnet_msgs::topics;
@@ -477,10 +476,7 @@ fn model_thread(
     rec: Option<RecordSender>,
 ) {
     let mut ipc = if p.ipc.enabled {
-        let cfg = ServiceConfig {
-            buffer: p.ipc.buffer,
-            max_subscribers: p.ipc.max_subscribers,
-        };
+        let cfg = p.ipc.service_config();
         match IpcOutputs::new(&p.horizons, &cfg) {
             Ok(i) => Some(i),
             Err(e) => {
