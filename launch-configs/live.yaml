@@ -34,6 +34,10 @@ defnet:
     discovery:
       range: localhost      # only this host; set subnet to reach other machines
       domain_id: 0
+    security:               # DDS Security (SROS2); ROS_SECURITY_* override these
+      enabled: false
+      keystore: null        # defnet security create-keystore DIR, relative to this file
+      enclave: /defnet
     ipc:
       enabled: true
       buffer: 4

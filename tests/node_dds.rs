@@ -8,7 +8,7 @@ use common::{cyclone_uri, python, repo, NetNs};
 use defnet_msgs::topics;
 use defnet_node::replay::compare::{compare, Tolerance};
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -847,4 +847,177 @@ fn soak_two_minutes_at_10_hz() {
     eprintln!(
         "soak: {skipped} frames skipped by the behind-policy, {published} k5 forecasts published"
     );
+}
+
+#[test]
+fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = NetNs::new("sros2");
+    let dir = tempfile::tempdir().unwrap();
+    let ks = dir.path().join("keystore");
+    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
+        .args(["security", "create-keystore"])
+        .arg(&ks)
+        .args([
+            "--enclave",
+            "/defnet",
+            "--enclave",
+            "/play",
+            "--enclave",
+            "/probe",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let params = ci_params_with(
+        dir.path(),
+        &format!("security: {{enabled: true, keystore: {}}}", ks.display()),
+    );
+    let (rec, log) = (dir.path().join("rec.mcap"), dir.path().join("node.log"));
+    let mut node = start_node_with(&ns, &params, &["--record", rec.to_str().unwrap()], &log);
+    let _kill_node = KillOnPanic(node.id());
+
+    // An unsecured Cyclone DDS peer publishing the bag and listening on every output topic.
+    let out = peer(&ns, &["--rate", "10", "--wait", "8", "--linger", "3"])
+        .output()
+        .expect("run cyclone peer");
+    let report = peer_report(&out);
+    let m = &report["matched"];
+    for w in ["image", "flow", "camera_info"] {
+        assert_eq!(m[w], 0, "{w}: {report}");
+    }
+    assert_eq!(m["data_back"], false, "{report}");
+    for (topic, n) in m["outputs"].as_object().unwrap() {
+        assert_eq!(n, 0, "{topic}: {report}");
+    }
+    assert_eq!(report["sent"]["image"], 70, "{report}");
+    for (topic, msgs) in report["received"].as_object().unwrap() {
+        assert_eq!(
+            msgs.as_array().map_or(0, |a| a.len()),
+            0,
+            "{topic}: {report}"
+        );
+    }
+
+    // Secured play (its own enclave) feeds the node; a secured probe reads its forecasts.
+    let mut probe = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "probe", "--source", "dds", "--k", "5", "--json", "--count", "5",
+        ])
+        .args(["--timeout", "90", "--params", params.to_str().unwrap()])
+        .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/probe")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let _kill_probe = KillOnPanic(probe.id());
+    let played = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .current_dir(repo())
+        .args(["play", "bags/sample", "--params", params.to_str().unwrap()])
+        .args(["--rate", "0.5", "--wait", "30"])
+        .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/play")
+        .output()
+        .unwrap();
+    assert!(
+        played.status.success(),
+        "{}",
+        String::from_utf8_lossy(&played.stderr)
+    );
+    let probed = {
+        let status = wait_exit(&mut probe, Duration::from_secs(90));
+        let mut s = String::new();
+        probe.stdout.take().unwrap().read_to_string(&mut s).unwrap();
+        (status, s)
+    };
+    assert!(probed.0.success(), "probe {:?}", probed.0);
+    assert_eq!(probed.1.lines().count(), 5, "{}", probed.1);
+    let node_log = stop_node(&mut node, &log);
+    assert!(node_log.contains("DDS security on"), "{node_log}");
+    let d = last_diagnostics(&rec);
+    // Only play's frames (70 at most): none of the Cyclone peer's 70 reached the node.
+    let frames: i64 = d["frames_in"].parse().unwrap();
+    assert!((60..=70).contains(&frames), "{d:?}\n{node_log}");
+
+    // A keystore whose certificate is from another CA, or expired, stops the node at start.
+    let other = dir.path().join("other");
+    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
+        .args(["security", "create-keystore"])
+        .arg(&other)
+        .args(["--enclave", "/defnet"])
+        .output()
+        .unwrap();
+    assert!(made.status.success());
+    std::fs::remove_file(ks.join("enclaves/defnet/cert.pem")).unwrap();
+    std::fs::copy(
+        other.join("enclaves/defnet/cert.pem"),
+        ks.join("enclaves/defnet/cert.pem"),
+    )
+    .unwrap();
+    std::fs::remove_file(ks.join("enclaves/defnet/key.pem")).unwrap();
+    std::fs::copy(
+        other.join("enclaves/defnet/key.pem"),
+        ks.join("enclaves/defnet/key.pem"),
+    )
+    .unwrap();
+    let refused = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "node",
+            "--params",
+            params.to_str().unwrap(),
+            "--duration",
+            "5",
+        ])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("does not verify against identity CA"), "{err}");
+    std::fs::remove_file(ks.join("enclaves/defnet/permissions.p7s")).unwrap();
+    let refused = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "node",
+            "--params",
+            params.to_str().unwrap(),
+            "--duration",
+            "5",
+        ])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("enclaves/defnet/permissions.p7s"), "{err}");
+
+    // RustDDS does not check validity dates; the node does, for its own enclave.
+    let expired = dir.path().join("expired");
+    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
+        .args(["security", "create-keystore"])
+        .arg(&expired)
+        .args(["--enclave", "/defnet", "--days", "0"])
+        .output()
+        .unwrap();
+    assert!(made.status.success());
+    std::thread::sleep(Duration::from_millis(1500));
+    let refused = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "node",
+            "--params",
+            params.to_str().unwrap(),
+            "--duration",
+            "5",
+        ])
+        .env("ROS_SECURITY_KEYSTORE", &expired)
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("is not valid now"), "{err}");
 }

@@ -55,10 +55,31 @@ enum Command {
     /// Compute optical flow from a bag's images (OpenCV DIS): writes a copy of BAG whose flow
     /// topic holds it, every other topic as it was.
     Flow(FlowArgs),
+    /// DDS Security (SROS2) keystores.
+    Security {
+        #[command(subcommand)]
+        command: SecurityCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SecurityCommand {
+    /// Make an SROS2 keystore (CA, governance, and per enclave an identity and permissions),
+    /// in the layout of `ros2 security create_keystore` + `create_enclave`.
+    CreateKeystore {
+        /// The keystore folder (must not exist).
+        dir: PathBuf,
+        /// Enclave paths, e.g. /defnet (repeatable).
+        #[arg(long = "enclave", required = true)]
+        enclaves: Vec<String>,
+        /// Days the certificates and permissions are valid.
+        #[arg(long, default_value_t = 3650)]
+        days: u32,
     },
 }
 
@@ -757,6 +778,27 @@ fn main() -> Result<()> {
         .init();
     match Cli::parse().command {
         Command::Info => println!("{}", defnet_model::torch_info::TorchInfo::probe()),
+        Command::Security {
+            command:
+                SecurityCommand::CreateKeystore {
+                    dir,
+                    enclaves,
+                    days,
+                },
+        } => {
+            let opts = defnet_node::ros::keystore::KeystoreOptions {
+                enclaves,
+                days,
+                ..Default::default()
+            };
+            defnet_node::ros::keystore::create_keystore(&dir, &opts)
+                .with_context(|| format!("creating the keystore {}", dir.display()))?;
+            println!(
+                "keystore {} with enclaves {:?}",
+                dir.display(),
+                opts.enclaves
+            );
+        }
         Command::Bag {
             command: BagCommand::Info { bag },
         } => {

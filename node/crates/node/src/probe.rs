@@ -172,6 +172,7 @@ async fn probe_dds(
     let info_sub: ros2_client::Subscription<CameraInfo> = node
         .create_subscription(&ti, Some(in_qos))
         .map_err(|e| anyhow!("subscribing: {e:?}"))?;
+    dds::spin(&mut node)?;
     let mut forecasts = std::pin::pin!(sub.async_stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
     let mut info: Option<CameraInfo> = None;

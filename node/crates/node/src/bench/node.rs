@@ -228,6 +228,7 @@ pub fn bench_node(opts: &NodeBenchOptions) -> Result<NodeBenchReport> {
         let sub: ros2_client::Subscription<DepthForecast> = node
             .create_subscription(&tf, Some(out_qos.clone()))
             .map_err(|e| anyhow!("subscription: {e:?}"))?;
+        dds::spin(&mut node)?;
         let dds_arrivals: Arrivals = Arc::default();
         {
             let arr = dds_arrivals.clone();

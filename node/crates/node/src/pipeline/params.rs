@@ -174,6 +174,30 @@ impl Default for DiscoveryParams {
     }
 }
 
+/// DDS Security (SROS2). `ROS_SECURITY_ENABLE`, `ROS_SECURITY_KEYSTORE`,
+/// `ROS_SECURITY_ENCLAVE_OVERRIDE` and `ROS_SECURITY_STRATEGY` override these.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SecurityParams {
+    /// Authenticate, access-control and encrypt every DDS exchange with the enclave below.
+    pub enabled: bool,
+    /// An SROS2 keystore (`defnet security create-keystore`, or `ros2 security
+    /// create_keystore`), relative to the params file's folder.
+    pub keystore: Option<PathBuf>,
+    /// The enclave of this node in the keystore.
+    pub enclave: String,
+}
+
+impl Default for SecurityParams {
+    fn default() -> Self {
+        SecurityParams {
+            enabled: false,
+            keystore: None,
+            enclave: "/defnet".into(),
+        }
+    }
+}
+
 /// Zero-copy outputs over iceoryx2.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -403,6 +427,7 @@ pub struct NodeParams {
     pub topics: TopicParams,
     pub qos: QosParams,
     pub discovery: DiscoveryParams,
+    pub security: SecurityParams,
     pub ipc: IpcParams,
     pub limits: LimitParams,
     pub record: RecordParams,
@@ -435,6 +460,7 @@ impl Default for NodeParams {
             topics: TopicParams::default(),
             qos: QosParams::default(),
             discovery: DiscoveryParams::default(),
+            security: SecurityParams::default(),
             ipc: IpcParams::default(),
             limits: LimitParams::default(),
             record: RecordParams::default(),
@@ -453,6 +479,10 @@ impl NodeParams {
             .with_context(|| format!("reading params file {}", path.display()))?;
         let mut p =
             Self::from_yaml(&text).with_context(|| format!("params file {}", path.display()))?;
+        if let Some(k) = p.security.keystore.as_mut().filter(|k| k.is_relative()) {
+            *k = std::path::absolute(path.parent().unwrap_or(Path::new("")).join(&*k))
+                .with_context(|| format!("resolving security.keystore: {}", k.display()))?;
+        }
         if p.weight_set() != WeightSet::Builtin && p.weights.is_relative() {
             // Absolute, so that `--print-params` output loads the same folder from anywhere.
             let joined = path.parent().unwrap_or(Path::new("")).join(&p.weights);
@@ -652,13 +682,28 @@ mod tests {
             WeightSet::Folder("/abs/w".into())
         );
         assert_eq!(file("builtin").weight_set(), WeightSet::Builtin);
+        let ks = |line: &str| {
+            let f = dir.path().join("s.yaml");
+            std::fs::write(
+                &f,
+                format!("defnet:\n  ros__parameters:\n    security: {line}\n"),
+            )
+            .unwrap();
+            NodeParams::from_file(&f).unwrap().security
+        };
+        assert_eq!(
+            ks("{enabled: true, keystore: keys}").keystore,
+            Some(std::path::absolute(dir.path().join("keys")).unwrap())
+        );
+        assert_eq!(ks("{keystore: /etc/ks}").keystore, Some("/etc/ks".into()));
+        assert_eq!(ks("{}"), SecurityParams::default());
+        assert!(!SecurityParams::default().enabled);
         assert_eq!(NodeParams::default().weight_set(), WeightSet::Builtin);
         // The shipped files compiled in parse, with the built-in weights.
         for text in [shipped::LIVE, shipped::REPLAY] {
-            assert_eq!(
-                NodeParams::from_yaml(text).unwrap().weight_set(),
-                WeightSet::Builtin
-            );
+            let p = NodeParams::from_yaml(text).unwrap();
+            assert_eq!(p.weight_set(), WeightSet::Builtin);
+            assert!(!p.security.enabled);
         }
     }
 }

@@ -37,23 +37,48 @@ pub fn domain_id(p: &NodeParams) -> Result<u16> {
     }
 }
 
-/// A ros2-client context on the configured domain and range.
+/// A ros2-client context on the configured domain and range, secured with the enclave that
+/// `security.*` and `ROS_SECURITY_*` name ([`super::security::resolve`]).
 pub fn context(p: &NodeParams) -> Result<Context> {
+    use super::security::{resolve, Security, SecurityEnv};
     let mut b = DomainParticipantBuilder::new(domain_id(p)?);
     if effective_range(p) == DiscoveryRange::Localhost {
         b = b.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
+    }
+    let security = resolve(&p.security, &SecurityEnv::from_process())?;
+    if let Security::Enclave(dir) = &security {
+        tracing::info!(enclave = %dir.display(), "DDS security on");
+        // RustDDS 0.15.1 reads unencrypted PKCS#8 keys only; the password is unused.
+        b = b.builtin_security(
+            ros2_client::dds::rustdds::DomainParticipantSecurityConfigFiles::with_ros_default_names(
+                dir,
+                String::new(),
+            ),
+        );
     }
     let dp = b.build().context("creating the DDS participant")?;
     Context::from_domain_participant(dp).context("creating the ROS 2 context")
 }
 
-/// The node `p` names, with its spinner running on the current tokio runtime.
+/// The node `p` names. Its spinner is not running yet: create every topic, publisher and
+/// subscription first, then call [`spin`].
 pub fn node(ctx: &Context, p: &NodeParams) -> Result<Node> {
     let name = NodeName::new(&p.namespace, &p.node_name)
         .map_err(|e| anyhow::anyhow!("node name {}/{}: {e:?}", p.namespace, p.node_name))?;
-    let mut node = ctx
-        .new_node(name, NodeOptions::new().enable_rosout(false))
-        .map_err(|e| anyhow::anyhow!("creating node: {e:?}"))?;
+    ctx.new_node(name, NodeOptions::new().enable_rosout(false))
+        .map_err(|e| anyhow::anyhow!("creating node: {e:?}"))
+}
+
+/// Starts `node`'s spinner on the current tokio runtime (parameter services, discovery
+/// events, the matched-subscriber counts).
+///
+/// Only after the node's own DDS entities exist: the spinner creates its `/clock` reader as
+/// it starts, and with DDS Security RustDDS 0.15.1 takes its participant lock and its
+/// security-plugin lock in opposite orders when it creates a topic (participant, then
+/// plugins) and a reader (plugins, then participant). A topic created on one thread while
+/// the spinner creates its reader on another deadlocks both for good (seen: `defnet play`
+/// hung in `create_topic` while the spinner waited in `create_datareader`).
+pub fn spin(node: &mut Node) -> Result<()> {
     let spinner = node
         .spinner()
         .map_err(|e| anyhow::anyhow!("node spinner: {e:?}"))?;
@@ -62,7 +87,7 @@ pub fn node(ctx: &Context, p: &NodeParams) -> Result<Node> {
             tracing::error!("ROS node spinner stopped: {e:?}");
         }
     });
-    Ok(node)
+    Ok(())
 }
 
 /// ROS QoS of a topic group.

@@ -3,7 +3,9 @@
 pub mod clock;
 pub mod dds;
 pub mod ipc;
+pub mod keystore;
 pub mod node;
 pub mod play;
 pub mod recorder;
+pub mod security;
 mod shm;

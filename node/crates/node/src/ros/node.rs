@@ -189,6 +189,7 @@ async fn run_async(p: NodeParams, opts: RunOptions) -> Result<()> {
         .create_publisher(&td, Some(diag_qos))
         .map(Arc::new)
         .map_err(|e| anyhow::anyhow!("publisher {}: {e:?}", p.topics.diagnostics))?;
+    dds::spin(&mut node)?;
 
     let model = {
         let (shared, p, rec) = (shared.clone(), p.clone(), rec.clone());

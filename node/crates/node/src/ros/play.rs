@@ -166,6 +166,7 @@ async fn play_async(params: &NodeParams, opts: &PlayOptions) -> Result<PlaySumma
         }
         None => None,
     };
+    dds::spin(&mut node)?;
     // Like a driver that was already running: start once every topic has a reader (or the
     // wait is over), so the first frames are not sent into the void.
     let waited = tokio::time::Instant::now();
