@@ -154,14 +154,21 @@ fn signal(child: &Child, sig: &str) {
 }
 
 fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    wait_exit_or_kill(child, limit)
+        .unwrap_or_else(|| panic!("process did not exit within {limit:?}"))
+}
+
+/// The exit status, or None (and the process killed) after `limit`.
+fn wait_exit_or_kill(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
     let t = Instant::now();
     loop {
         if let Some(s) = child.try_wait().unwrap() {
-            return s;
+            return Some(s);
         }
         if t.elapsed() > limit {
             let _ = child.kill();
-            panic!("process did not exit within {limit:?}");
+            let _ = child.wait();
+            return None;
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -903,7 +910,29 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
         );
     }
 
-    // Secured play (its own enclave) feeds the node; a secured probe reads its forecasts.
+    // Secured play (its own enclave) feeds the node; a secured probe reads its forecasts. A
+    // probe with a complete keystore of another CA starts, fails the handshake and gets none.
+    let other = dir.path().join("other");
+    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
+        .args(["security", "create-keystore"])
+        .arg(&other)
+        .args(["--enclave", "/defnet"])
+        .output()
+        .unwrap();
+    assert!(made.status.success());
+    let stranger = ns
+        .command(env!("CARGO_BIN_EXE_defnet"))
+        .args([
+            "probe", "--source", "dds", "--k", "5", "--json", "--count", "1",
+        ])
+        .args(["--timeout", "60", "--params", params.to_str().unwrap()])
+        .env("ROS_SECURITY_KEYSTORE", &other)
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(dir.path().join("stranger.log")).unwrap())
+        .spawn()
+        .unwrap();
+    let _kill_stranger = KillOnPanic(stranger.id());
+    let probe_log = dir.path().join("probe.log");
     let mut probe = ns
         .command(env!("CARGO_BIN_EXE_defnet"))
         .args([
@@ -912,7 +941,9 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
         .args(["--timeout", "90", "--params", params.to_str().unwrap()])
         .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/probe")
         .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        // A file, not a pipe: RustDDS logs every refused packet, and an unread pipe that
+        // fills up blocks the probe.
+        .stderr(std::fs::File::create(&probe_log).unwrap())
         .spawn()
         .unwrap();
     let _kill_probe = KillOnPanic(probe.id());
@@ -930,13 +961,30 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
         String::from_utf8_lossy(&played.stderr)
     );
     let probed = {
-        let status = wait_exit(&mut probe, Duration::from_secs(90));
+        let status = wait_exit_or_kill(&mut probe, Duration::from_secs(90));
         let mut s = String::new();
         probe.stdout.take().unwrap().read_to_string(&mut s).unwrap();
         (status, s)
     };
-    assert!(probed.0.success(), "probe {:?}", probed.0);
+    let tail = |path: &std::path::Path| {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().filter(|l| !l.contains("INFO")).collect();
+        lines[lines.len().saturating_sub(20)..].join("\n")
+    };
+    assert!(
+        probed.0.is_some_and(|s| s.success()),
+        "probe {:?}\nnode log:\n{}\nprobe log:\n{}",
+        probed.0,
+        tail(&log),
+        tail(&probe_log)
+    );
     assert_eq!(probed.1.lines().count(), 5, "{}", probed.1);
+    let stranger = stranger.wait_with_output().unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&stranger.stdout).lines().count(),
+        0,
+        "a probe of another CA got forecasts"
+    );
     let node_log = stop_node(&mut node, &log);
     assert!(node_log.contains("DDS security on"), "{node_log}");
     let d = last_diagnostics(&rec);
@@ -945,14 +993,6 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
     assert!((60..=70).contains(&frames), "{d:?}\n{node_log}");
 
     // A keystore whose certificate is from another CA, or expired, stops the node at start.
-    let other = dir.path().join("other");
-    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
-        .args(["security", "create-keystore"])
-        .arg(&other)
-        .args(["--enclave", "/defnet"])
-        .output()
-        .unwrap();
-    assert!(made.status.success());
     std::fs::remove_file(ks.join("enclaves/defnet/cert.pem")).unwrap();
     std::fs::copy(
         other.join("enclaves/defnet/cert.pem"),
