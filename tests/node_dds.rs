@@ -856,30 +856,50 @@ fn soak_two_minutes_at_10_hz() {
     );
 }
 
+/// `defnet security create-keystore KS --enclave E... [--days D]`, checked.
+fn create_keystore(ks: &std::path::Path, enclaves: &[&str], days: Option<u32>) {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_defnet"));
+    c.args(["security", "create-keystore"]).arg(ks);
+    for e in enclaves {
+        c.args(["--enclave", e]);
+    }
+    if let Some(d) = days {
+        c.args(["--days", &d.to_string()]);
+    }
+    let made = c.output().unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+}
+
+/// Starts `defnet node` with `params` (and `env`), which must fail at start; its stderr.
+fn refused_start(ns: &NetNs, params: &std::path::Path, env: &[(&str, &std::path::Path)]) -> String {
+    let mut c = ns.command(env!("CARGO_BIN_EXE_defnet"));
+    c.args([
+        "node",
+        "--params",
+        params.to_str().unwrap(),
+        "--duration",
+        "5",
+    ]);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let out = c.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "the node started: {err}");
+    err
+}
+
 #[test]
 fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let ns = NetNs::new("sros2");
     let dir = tempfile::tempdir().unwrap();
     let ks = dir.path().join("keystore");
-    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
-        .args(["security", "create-keystore"])
-        .arg(&ks)
-        .args([
-            "--enclave",
-            "/defnet",
-            "--enclave",
-            "/play",
-            "--enclave",
-            "/probe",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        made.status.success(),
-        "{}",
-        String::from_utf8_lossy(&made.stderr)
-    );
+    create_keystore(&ks, &["/defnet", "/play", "/probe"], None);
     let params = ci_params_with(
         dir.path(),
         &format!("security: {{enabled: true, keystore: {}}}", ks.display()),
@@ -913,13 +933,7 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
     // Secured play (its own enclave) feeds the node; a secured probe reads its forecasts. A
     // probe with a complete keystore of another CA starts, fails the handshake and gets none.
     let other = dir.path().join("other");
-    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
-        .args(["security", "create-keystore"])
-        .arg(&other)
-        .args(["--enclave", "/defnet"])
-        .output()
-        .unwrap();
-    assert!(made.status.success());
+    create_keystore(&other, &["/defnet"], None);
     let stranger = ns
         .command(env!("CARGO_BIN_EXE_defnet"))
         .args([
@@ -993,71 +1007,20 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
     assert!((60..=70).contains(&frames), "{d:?}\n{node_log}");
 
     // A keystore whose certificate is from another CA, or expired, stops the node at start.
-    std::fs::remove_file(ks.join("enclaves/defnet/cert.pem")).unwrap();
-    std::fs::copy(
-        other.join("enclaves/defnet/cert.pem"),
-        ks.join("enclaves/defnet/cert.pem"),
-    )
-    .unwrap();
-    std::fs::remove_file(ks.join("enclaves/defnet/key.pem")).unwrap();
-    std::fs::copy(
-        other.join("enclaves/defnet/key.pem"),
-        ks.join("enclaves/defnet/key.pem"),
-    )
-    .unwrap();
-    let refused = ns
-        .command(env!("CARGO_BIN_EXE_defnet"))
-        .args([
-            "node",
-            "--params",
-            params.to_str().unwrap(),
-            "--duration",
-            "5",
-        ])
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    let err = String::from_utf8_lossy(&refused.stderr);
+    for f in ["enclaves/defnet/cert.pem", "enclaves/defnet/key.pem"] {
+        std::fs::remove_file(ks.join(f)).unwrap();
+        std::fs::copy(other.join(f), ks.join(f)).unwrap();
+    }
+    let err = refused_start(&ns, &params, &[]);
     assert!(err.contains("does not verify against identity CA"), "{err}");
     std::fs::remove_file(ks.join("enclaves/defnet/permissions.p7s")).unwrap();
-    let refused = ns
-        .command(env!("CARGO_BIN_EXE_defnet"))
-        .args([
-            "node",
-            "--params",
-            params.to_str().unwrap(),
-            "--duration",
-            "5",
-        ])
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    let err = String::from_utf8_lossy(&refused.stderr);
+    let err = refused_start(&ns, &params, &[]);
     assert!(err.contains("enclaves/defnet/permissions.p7s"), "{err}");
 
     // RustDDS does not check validity dates; the node does, for its own enclave.
     let expired = dir.path().join("expired");
-    let made = Command::new(env!("CARGO_BIN_EXE_defnet"))
-        .args(["security", "create-keystore"])
-        .arg(&expired)
-        .args(["--enclave", "/defnet", "--days", "0"])
-        .output()
-        .unwrap();
-    assert!(made.status.success());
+    create_keystore(&expired, &["/defnet"], Some(0));
     std::thread::sleep(Duration::from_millis(1500));
-    let refused = ns
-        .command(env!("CARGO_BIN_EXE_defnet"))
-        .args([
-            "node",
-            "--params",
-            params.to_str().unwrap(),
-            "--duration",
-            "5",
-        ])
-        .env("ROS_SECURITY_KEYSTORE", &expired)
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    let err = String::from_utf8_lossy(&refused.stderr);
+    let err = refused_start(&ns, &params, &[("ROS_SECURITY_KEYSTORE", &expired)]);
     assert!(err.contains("is not valid now"), "{err}");
 }

@@ -660,15 +660,12 @@ mod tests {
     #[test]
     fn relative_weights_are_taken_from_the_params_files_folder() {
         let dir = tempfile::tempdir().unwrap();
-        let file = |weights: &str| {
+        let load = |line: &str| {
             let f = dir.path().join("p.yaml");
-            std::fs::write(
-                &f,
-                format!("defnet:\n  ros__parameters:\n    weights: {weights}\n"),
-            )
-            .unwrap();
+            std::fs::write(&f, format!("defnet:\n  ros__parameters:\n    {line}\n")).unwrap();
             NodeParams::from_file(&f).unwrap()
         };
+        let file = |weights: &str| load(&format!("weights: {weights}"));
         assert_eq!(
             file("mine").weight_set(),
             WeightSet::Folder(std::path::absolute(dir.path().join("mine")).unwrap())
@@ -682,15 +679,7 @@ mod tests {
             WeightSet::Folder("/abs/w".into())
         );
         assert_eq!(file("builtin").weight_set(), WeightSet::Builtin);
-        let ks = |line: &str| {
-            let f = dir.path().join("s.yaml");
-            std::fs::write(
-                &f,
-                format!("defnet:\n  ros__parameters:\n    security: {line}\n"),
-            )
-            .unwrap();
-            NodeParams::from_file(&f).unwrap().security
-        };
+        let ks = |v: &str| load(&format!("security: {v}")).security;
         assert_eq!(
             ks("{enabled: true, keystore: keys}").keystore,
             Some(std::path::absolute(dir.path().join("keys")).unwrap())
