@@ -141,18 +141,21 @@ fn smime(document: &str, cert: &X509, key: &PKey<Private>) -> Result<Vec<u8>, Ke
     Ok(p7.to_smime(document.as_bytes(), flags)?)
 }
 
-fn governance((lo, hi): (u16, u16)) -> String {
+/// The `<domains>` element of governance and permissions, indented by `indent` spaces.
+fn domains_xml((lo, hi): (u16, u16), indent: usize) -> String {
+    let pad = " ".repeat(indent);
+    format!(
+        "{pad}<domains>\n{pad}  <id_range>\n{pad}    <min>{lo}</min>\n{pad}    <max>{hi}</max>\n{pad}  </id_range>\n{pad}</domains>"
+    )
+}
+
+fn governance(ids: (u16, u16)) -> String {
     format!(
         r#"<?xml version="1.0" encoding="UTF-8"?>
 <dds xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" xsi:noNamespaceSchemaLocation="http://www.omg.org/spec/DDS-Security/20170901/omg_shared_ca_governance.xsd">
   <domain_access_rules>
     <domain_rule>
-      <domains>
-        <id_range>
-          <min>{lo}</min>
-          <max>{hi}</max>
-        </id_range>
-      </domains>
+{}
       <allow_unauthenticated_participants>false</allow_unauthenticated_participants>
       <enable_join_access_control>true</enable_join_access_control>
       <discovery_protection_kind>ENCRYPT_WITH_ORIGIN_AUTHENTICATION</discovery_protection_kind>
@@ -172,11 +175,12 @@ fn governance((lo, hi): (u16, u16)) -> String {
     </domain_rule>
   </domain_access_rules>
 </dds>
-"#
+"#,
+        domains_xml(ids, 6)
     )
 }
 
-fn permissions(enclave: &str, (lo, hi): (u16, u16), cert: &X509) -> String {
+fn permissions(enclave: &str, ids: (u16, u16), cert: &X509) -> String {
     // DDS Security's validity is UTC without a zone suffix.
     let when = |t: &openssl::asn1::Asn1TimeRef| {
         let d = Asn1Time::from_unix(0)
@@ -196,12 +200,7 @@ fn permissions(enclave: &str, (lo, hi): (u16, u16), cert: &X509) -> String {
         <not_after>{}</not_after>
       </validity>
       <allow_rule>
-        <domains>
-          <id_range>
-            <min>{lo}</min>
-            <max>{hi}</max>
-          </id_range>
-        </domains>
+{}
         <publish>
           <topics>
             <topic>*</topic>
@@ -219,7 +218,8 @@ fn permissions(enclave: &str, (lo, hi): (u16, u16), cert: &X509) -> String {
 </dds>
 "#,
         when(cert.not_before()),
-        when(cert.not_after())
+        when(cert.not_after()),
+        domains_xml(ids, 8)
     )
 }
 
