@@ -573,6 +573,10 @@ struct TrainArgs {
     /// (pixels from the flow of infinity under the ego-motion); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     flow_parallax_px: f64,
+    /// Scale of the flow-consistency term's robust penalty `s ln(1 + e / s)`, pixels: L1 for
+    /// errors well under it, logarithmic above.
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_FLOW_ROBUST_PX)]
+    flow_robust_px: f64,
     /// Weight of the prior that pulls the mean disparity logit towards that of 10 m (keeps
     /// the sigmoid out of saturation early on; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_PRIOR_WEIGHT)]
@@ -615,6 +619,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_consistency = args.flow_consistency;
         o.flow_automask = !args.no_flow_automask;
         o.flow_parallax_px = args.flow_parallax_px;
+        o.flow_robust_px = args.flow_robust_px;
         o.prior_weight = args.prior_weight;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);

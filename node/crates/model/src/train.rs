@@ -144,6 +144,11 @@ pub struct TrainOptions {
     /// at the ego's speed shows no parallax and stays masked. 0: off (files from before it).
     #[serde(default)]
     pub flow_parallax_px: f64,
+    /// Scale s of the flow-consistency term's robust penalty `s ln(1 + e / s)`, pixels: L1
+    /// for errors well under s, logarithmic above (the flow of moving vehicles). Files from
+    /// before it: 1 px.
+    #[serde(default = "default_flow_robust_px")]
+    pub flow_robust_px: f64,
     /// Forecast stage: weight of the paper's Eq. 2 as a dense loss, the L1 distance per
     /// pyramid level between the forecast features and the frozen Oracle encoder's features
     /// of the observed frame t+k (self-supervised like the distillation).
@@ -173,9 +178,12 @@ pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
 /// Default of [`TrainOptions::feature_loss`].
 pub const DEFAULT_FEATURE_LOSS: f64 = 0.1;
 
-/// Scale of the flow-consistency term's robust penalty, pixels: `s ln(1 + e / s)` is L1 for
-/// small errors and grows only logarithmically for the flow of moving vehicles.
-const FLOW_ROBUST_SCALE: f64 = 1.0;
+/// Default of [`TrainOptions::flow_robust_px`], pixels.
+pub const DEFAULT_FLOW_ROBUST_PX: f64 = 1.0;
+
+fn default_flow_robust_px() -> f64 {
+    DEFAULT_FLOW_ROBUST_PX
+}
 
 fn default_prior_weight() -> f64 {
     DEFAULT_PRIOR_WEIGHT
@@ -220,6 +228,7 @@ impl TrainOptions {
             flow_consistency: DEFAULT_FLOW_CONSISTENCY,
             flow_automask: true,
             flow_parallax_px: 0.0,
+            flow_robust_px: DEFAULT_FLOW_ROBUST_PX,
             feature_loss: if stage_is_forecast {
                 DEFAULT_FEATURE_LOSS
             } else {
@@ -405,7 +414,8 @@ fn view_synthesis_loss(
                 .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
                 .clamp_min(1e-8)
                 .sqrt();
-            let robust = (e / FLOW_ROBUST_SCALE).log1p() * FLOW_ROBUST_SCALE;
+            let s = opt.flow_robust_px;
+            let robust = (e / s).log1p() * s;
             // Only where the photometric automask keeps the pixel: a car driving at the ego's
             // speed shows the flow of infinity, and the unwarped source explains it best.
             let robust = if opt.flow_automask {
@@ -614,6 +624,11 @@ pub fn train(
         );
         tracing::info!(copied, of = oracle_vs.len(), init = %init.display(), "initial weights");
     }
+    anyhow::ensure!(
+        opt.flow_robust_px > 0.0,
+        "flow_robust_px must be positive pixels, got {}",
+        opt.flow_robust_px
+    );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
     let seqs: Vec<Sequence> = bags
