@@ -581,6 +581,10 @@ struct TrainArgs {
     /// the sigmoid out of saturation early on; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_PRIOR_WEIGHT)]
     prior_weight: f64,
+    /// That prior's mean over the pixels the photometric automask keeps (the masked sky
+    /// then stays out of it), not over the whole image.
+    #[arg(long)]
+    prior_automask: bool,
     /// Forecast stage: weight of Eq. 2 as a dense loss (forecast features against the frozen
     /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_FEATURE_LOSS)]
@@ -621,6 +625,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_parallax_px = args.flow_parallax_px;
         o.flow_robust_px = args.flow_robust_px;
         o.prior_weight = args.prior_weight;
+        o.prior_automask = args.prior_automask;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

@@ -188,6 +188,21 @@ pub fn pyramid_photometric_loss(
     (total / levels as f64, mask)
 }
 
+/// The anti-saturation prior: the squared distance of the mean disparity logit from
+/// `prior_logit`. With `kept` (B x 1 x H x W, 1 where the photometric automask keeps the
+/// pixel) the mean runs over the kept pixels only, so the masked sky (no photometric signal)
+/// is not pulled in to balance the mean of the rest.
+pub fn logit_prior(logit: &Tensor, prior_logit: f64, kept: Option<&Tensor>) -> Tensor {
+    let mean = match kept {
+        Some(m) => {
+            let m = m.detach();
+            (logit * &m).sum(Kind::Float) / (m.sum(Kind::Float) + 1e-6)
+        }
+        None => logit.mean(Kind::Float),
+    };
+    (mean - prior_logit).square()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,5 +262,31 @@ mod tests {
         let future = invert_transform(&past);
         assert!(pose_consistency(&past, &future).double_value(&[]) < 1e-6);
         assert!(pose_consistency(&past, &past).double_value(&[]) > 0.1);
+    }
+
+    #[test]
+    fn masked_logit_prior_ignores_the_dropped_pixels() {
+        // Kept half at the prior's logit, dropped half far off: only the mask hides it.
+        let logit = Tensor::cat(
+            &[
+                Tensor::full([1, 1, 4, 4], 0.5, (Kind::Float, tch::Device::Cpu)),
+                Tensor::full([1, 1, 4, 4], -6.0, (Kind::Float, tch::Device::Cpu)),
+            ],
+            3,
+        );
+        let kept = Tensor::cat(
+            &[
+                Tensor::ones([1, 1, 4, 4], (Kind::Float, tch::Device::Cpu)),
+                Tensor::zeros([1, 1, 4, 4], (Kind::Float, tch::Device::Cpu)),
+            ],
+            3,
+        );
+        let masked = logit_prior(&logit, 0.5, Some(&kept)).double_value(&[]);
+        let plain = logit_prior(&logit, 0.5, None).double_value(&[]);
+        assert!(masked < 1e-9, "masked prior {masked}");
+        assert!(
+            (plain - 3.25f64.powi(2)).abs() < 1e-4,
+            "plain prior {plain}"
+        );
     }
 }

@@ -5,7 +5,9 @@
 use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
 use super::geometry::rigid_flow;
-use super::losses::{pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views};
+use super::losses::{
+    logit_prior, pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views,
+};
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
 use super::pose::{PoseNet, PoseNetOptions};
 use crate::weights::WeightFile;
@@ -113,6 +115,11 @@ pub struct TrainOptions {
     /// places the sky, the prior fights it.
     #[serde(default = "default_prior_weight")]
     pub prior_weight: f64,
+    /// The prior's mean over the pixels the photometric automask keeps, not the whole
+    /// image: the masked sky then no longer balances the mean of the rest (the whole-image
+    /// mean pulled it near). Files from before it: off.
+    #[serde(default)]
+    pub prior_automask: bool,
     /// Oracle stage: start from the weights in this file (every variable whose name and shape
     /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
     /// fine-tune the shipped Oracle on drives of your own.
@@ -222,6 +229,7 @@ impl TrainOptions {
             pcab: true,
             prior_depth: Some(DEFAULT_PRIOR_DEPTH),
             prior_weight: DEFAULT_PRIOR_WEIGHT,
+            prior_automask: false,
             init: None,
             pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
             pose_flow: true,
@@ -380,7 +388,7 @@ fn view_synthesis_loss(
     let prior = opt
         .prior_depth
         .map_or(0.0, |d| depth_to_logit(d, cfg.min_depth, cfg.max_depth));
-    let reg = (logit.mean(Kind::Float) - prior).square() * opt.prior_weight;
+    let reg = logit_prior(logit, prior, opt.prior_automask.then_some(&mask)) * opt.prior_weight;
     let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
     if let Some(pc) = pc {
         loss += pc * opt.weights.pose_consistency;
