@@ -45,28 +45,69 @@ fn without(src: &Path, dst: &Path, drop: &[&str]) {
 
 #[test]
 fn forecaster_starts_exactly_as_copy_last() {
-    tch::manual_seed(3);
-    let cfg = ModelConfig::tiny(5);
-    let ovs = nn::VarStore::new(tch::Device::Cpu);
-    let oracle = Oracle::new(&ovs.root(), &cfg);
-    let vs = nn::VarStore::new(tch::Device::Cpu);
-    let net = DeFNet::new(&vs.root(), &cfg, true);
-    assert!(copy_matching(&vs, &ovs) > 0);
-    let frames: Vec<Tensor> = (0..4)
-        .map(|_| Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu)))
-        .collect();
-    let flows: Vec<Tensor> = (0..4)
-        .map(|_| Tensor::randn([1, 2, 64, 128], (Kind::Float, tch::Device::Cpu)) * 3.0)
-        .collect();
-    let rgb: Vec<Vec<Tensor>> = frames
-        .iter()
-        .map(|f| oracle.encoder.forward(&normalise(f)))
-        .collect();
-    let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
-    let out = net.forward(&rgb, &fl, 64, 128);
-    let copy_last = oracle.forward(&frames[3]);
-    let diff = (out.logit - copy_last).abs().max().double_value(&[]);
-    assert!(diff < 1e-5, "forecast differs from Copy-Last by {diff}");
+    // With the decoder's image skip the forecast must read frame t's image, as the Oracle
+    // on frame t does.
+    for image_skip in [false, true] {
+        tch::manual_seed(3);
+        let cfg = ModelConfig {
+            decoder_image_skip: image_skip,
+            ..ModelConfig::tiny(5)
+        };
+        let ovs = nn::VarStore::new(tch::Device::Cpu);
+        let oracle = Oracle::new(&ovs.root(), &cfg);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let net = DeFNet::new(&vs.root(), &cfg, true);
+        assert!(copy_matching(&vs, &ovs) > 0);
+        let frames: Vec<Tensor> = (0..4)
+            .map(|_| Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu)))
+            .collect();
+        let flows: Vec<Tensor> = (0..4)
+            .map(|_| Tensor::randn([1, 2, 64, 128], (Kind::Float, tch::Device::Cpu)) * 3.0)
+            .collect();
+        let rgb: Vec<Vec<Tensor>> = frames
+            .iter()
+            .map(|f| oracle.encoder.forward(&normalise(f)))
+            .collect();
+        let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
+        let out = net.forward(&rgb, &fl, &normalise(&frames[3]), 64, 128);
+        let copy_last = oracle.forward(&frames[3]);
+        let diff = (out.logit - copy_last).abs().max().double_value(&[]);
+        assert!(
+            diff < 1e-5,
+            "forecast (image skip {image_skip}) differs from Copy-Last by {diff}"
+        );
+    }
+}
+
+#[test]
+fn an_oracle_grown_an_image_skip_starts_as_the_oracle_it_came_from() {
+    tch::manual_seed(5);
+    let cfg = ModelConfig::tiny(0);
+    let old_vs = nn::VarStore::new(tch::Device::Cpu);
+    let old = Oracle::new(&old_vs.root(), &cfg);
+    let grown_vs = nn::VarStore::new(tch::Device::Cpu);
+    let grown = Oracle::new(
+        &grown_vs.root(),
+        &ModelConfig {
+            decoder_image_skip: true,
+            ..cfg.clone()
+        },
+    );
+    let image = Tensor::rand([2, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
+    let before = (grown.forward(&image) - old.forward(&image))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(
+        before > 1e-3,
+        "the two Oracles start equal ({before}): the test would prove nothing"
+    );
+    assert_eq!(copy_matching(&grown_vs, &old_vs), old_vs.len());
+    let diff = (grown.forward(&image) - old.forward(&image))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(diff < 1e-5, "the grown Oracle differs by {diff}");
 }
 
 #[test]

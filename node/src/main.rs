@@ -585,6 +585,10 @@ struct TrainArgs {
     /// then stays out of it), not over the whole image.
     #[arg(long)]
     prior_automask: bool,
+    /// Oracle stage: the depth decoder's last, full-resolution stage also sees the image
+    /// (the encoder's finest level is at half resolution); the forecasters inherit it.
+    #[arg(long)]
+    decoder_image_skip: bool,
     /// Forecast stage: weight of Eq. 2 as a dense loss (forecast features against the frozen
     /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_FEATURE_LOSS)]
@@ -626,6 +630,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.flow_robust_px = args.flow_robust_px;
         o.prior_weight = args.prior_weight;
         o.prior_automask = args.prior_automask;
+        o.decoder_image_skip = args.decoder_image_skip;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

@@ -53,6 +53,11 @@ pub struct ModelConfig {
     /// window, so the depth net cannot tell such a surface from the sky.
     #[serde(default = "default_far_depth")]
     pub far_depth: f64,
+    /// The depth decoder's last (full-resolution) stage also sees the image (frame t's for a
+    /// forecast), so that edges such as the skyline can be placed to the pixel: the encoder's
+    /// finest level is at half resolution. Files from before it existed had none.
+    #[serde(default)]
+    pub decoder_image_skip: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -81,6 +86,7 @@ impl ModelConfig {
             correlation_radius: 1,
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
+            decoder_image_skip: false,
         }
     }
 
@@ -105,6 +111,7 @@ impl ModelConfig {
             correlation_radius: 3,
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
+            decoder_image_skip: false,
         }
     }
 

@@ -416,6 +416,9 @@ pub fn breakdown_markdown(b: &BTreeMap<(String, String), ErrorBreakdown>) -> Str
     s
 }
 
+/// How far from a true surface (pixels, Chebyshev) a sky pixel counts as the skyline's edge.
+pub const SKYLINE_PX: usize = 2;
+
 /// How often the nearest obstacle in the corridor ahead (`planning::nearest_obstacle` with
 /// the default 2 m corridor) of a forecast agrees with the same function on the true depth
 /// at the target time. A clear corridor counts as an obstacle at the corridor's range.
@@ -430,6 +433,10 @@ pub struct PlannerView {
     /// Pixels of true sky (+inf), and those published as a surface nearer than 80 m.
     pub sky_pixels: usize,
     pub sky_as_surface: usize,
+    /// Of `sky_as_surface`, those within [`SKYLINE_PX`] pixels of a true surface: the
+    /// skyline's edge, against the open sky.
+    #[serde(default)]
+    pub sky_as_surface_at_skyline: usize,
     /// Pixels of real surfaces nearer than 80 m, and those published as +inf.
     pub surface_pixels: usize,
     pub surface_as_sky: usize,
@@ -453,10 +460,26 @@ impl PlannerView {
         self.forecasts += 1;
         self.within_15 += usize::from((p - t).abs() <= 0.15 * t);
         self.phantoms += usize::from(p < 0.5 * t);
-        for (&g, &d) in gt.iter().zip(pred) {
+        let near_surface = |i: usize| {
+            let (x, y) = ((i % w) as isize, (i / w) as isize);
+            let r = SKYLINE_PX as isize;
+            (-r..=r).any(|dy| {
+                (-r..=r).any(|dx| {
+                    let (u, v) = (x + dx, y + dy);
+                    u >= 0
+                        && v >= 0
+                        && (u as usize) < w
+                        && (v as usize) < h
+                        && gt[v as usize * w + u as usize].is_finite()
+                })
+            })
+        };
+        for (i, (&g, &d)) in gt.iter().zip(pred).enumerate() {
             if g == f32::INFINITY {
                 self.sky_pixels += 1;
-                self.sky_as_surface += usize::from(d < MAX_EVAL_DEPTH);
+                let surface = d < MAX_EVAL_DEPTH;
+                self.sky_as_surface += usize::from(surface);
+                self.sky_as_surface_at_skyline += usize::from(surface && near_surface(i));
             } else if g.is_finite() && g < MAX_EVAL_DEPTH {
                 self.surface_pixels += 1;
                 self.surface_as_sky += usize::from(d == f32::INFINITY);
@@ -475,15 +498,17 @@ pub fn planner_markdown(planner: &BTreeMap<(String, String), PlannerView>) -> St
     let mut s = String::from(
         "\n**Planner's view** (nearest obstacle in the 2 m corridor, metric scale, against the \
          same on the true depth at the target time; sky: true +inf pixels published nearer \
-         than 80 m, and surfaces nearer than 80 m published as +inf)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | surface as sky |\n|---|---|---|---|---|---|---|\n",
+         than 80 m, of them within 2 px of a true surface, and surfaces nearer than 80 m published \
+         as +inf)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky |\n|---|---|---|---|---|---|---|---|\n",
     );
     for ((k, method), p) in planner {
         s += &format!(
-            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.4} |\n",
+            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.2} | {:.4} |\n",
             p.forecasts,
             p.within_fraction(),
             p.phantoms,
             p.sky_as_surface as f64 / p.sky_pixels.max(1) as f64,
+            p.sky_as_surface_at_skyline as f64 / p.sky_as_surface.max(1) as f64,
             p.surface_as_sky as f64 / p.surface_pixels.max(1) as f64,
         );
     }
@@ -590,14 +615,21 @@ pub fn evaluate(
         let n = seq.frames.len();
         tch::no_grad(|| -> Result<()> {
             // Each frame is encoded once; forecasts reuse the cached features.
-            let feats: Vec<Vec<Tensor>> = seq
+            let normalised: Vec<Tensor> = seq
                 .frames
                 .iter()
-                .map(|f| oracle.encoder.forward(&normalise(&f.image.unsqueeze(0))))
+                .map(|f| normalise(&f.image.unsqueeze(0)))
+                .collect();
+            let feats: Vec<Vec<Tensor>> = normalised
+                .iter()
+                .map(|i| oracle.encoder.forward(i))
                 .collect();
             let oracle_depth: Vec<Tensor> = feats
                 .iter()
-                .map(|f| logit_to_depth(&oracle.decoder.forward(f), cfg.min_depth, cfg.max_depth))
+                .zip(&normalised)
+                .map(|(f, i)| {
+                    logit_to_depth(&oracle.decoder.forward(f, i), cfg.min_depth, cfg.max_depth)
+                })
                 .collect();
             // The Oracle on every frame with ground truth: the depth of the current frame,
             // the bound on every forecast (`k0`).
@@ -695,7 +727,7 @@ pub fn evaluate(
                             .iter()
                             .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
                             .collect();
-                        let out = net.net.forward(&rgb, &fl, h, w);
+                        let out = net.net.forward(&rgb, &fl, &normalised[t], h, w);
                         let depth = logit_to_depth(&out.logit, cfg.min_depth, cfg.max_depth);
                         let label = if net.name == crate::weights::forecaster_name(k) {
                             "defnet".to_string()

@@ -48,6 +48,8 @@ struct Head {
 }
 
 struct Cached {
+    /// The normalised image (the decoders' image skip).
+    image: Tensor,
     rgb: Vec<Tensor>,
     /// Per head, its flow features.
     flow: Vec<Vec<Tensor>>,
@@ -170,12 +172,11 @@ impl Forecaster {
     }
 
     fn encode(&self, image: &Tensor, flow: &Tensor) -> Cached {
-        let rgb = self
-            .oracle
-            .encoder
-            .forward(&normalise(&self.prepare(image)));
+        let image = normalise(&self.prepare(image));
+        let rgb = self.oracle.encoder.forward(&image);
         let f = self.prepare(flow);
         Cached {
+            image,
             rgb,
             flow: self.heads.iter().map(|h| h.net.encode_flow(&f)).collect(),
         }
@@ -195,7 +196,8 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                let out = head.net.forward(&rgb, &flow, h, w);
+                let latest = frames[frames.len() - 1];
+                let out = head.net.forward(&rgb, &flow, &latest.image, h, w);
                 let depth = logit_to_depth(
                     &out.logit.to_kind(Kind::Float),
                     self.config.min_depth,

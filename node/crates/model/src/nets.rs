@@ -111,33 +111,54 @@ pub struct DepthDecoder {
     up: Vec<nn::Conv2D>,
     fuse: Vec<nn::Conv2D>,
     out: nn::Conv2D,
+    image_skip: bool,
 }
 
+/// Channels of the image that [`DepthDecoder`]'s last stage sees with `image_skip`.
+const IMAGE_SKIP_CHANNELS: i64 = 3;
+
 impl DepthDecoder {
-    pub fn new(p: nn::Path, enc: &[i64], dec: &[i64]) -> Self {
+    /// `image_skip`: the last stage also sees the (normalised) image, see
+    /// [`ModelConfig::decoder_image_skip`].
+    pub fn new(p: nn::Path, enc: &[i64], dec: &[i64], image_skip: bool) -> Self {
         let n = enc.len();
         let mut up = Vec::new();
         let mut fuse = Vec::new();
         for l in (0..n).rev() {
             let cin = if l == n - 1 { enc[l] } else { dec[l + 1] };
             up.push(conv(&p / format!("up{l}"), cin, dec[l], 3, 1));
-            let skip = if l > 0 { enc[l - 1] } else { 0 };
+            let skip = match l {
+                0 if image_skip => IMAGE_SKIP_CHANNELS,
+                0 => 0,
+                _ => enc[l - 1],
+            };
             fuse.push(conv(&p / format!("fuse{l}"), dec[l] + skip, dec[l], 3, 1));
         }
         DepthDecoder {
             up,
             fuse,
             out: conv(&p / "disp", dec[0], 1, 3, 1),
+            image_skip,
         }
     }
 
-    pub fn forward(&self, feats: &[Tensor]) -> Tensor {
+    /// Disparity logit from the encoder's features and `image`, the normalised image at
+    /// full resolution (B x 3 x H x W; read only with `image_skip`).
+    pub fn forward(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
         let n = feats.len();
         let mut x = feats[n - 1].shallow_clone();
         for (i, l) in (0..n).rev().enumerate() {
             x = up2(&self.up[i].forward(&x).elu());
             if l > 0 {
                 x = Tensor::cat(&[&x, &feats[l - 1]], 1);
+            } else if self.image_skip {
+                let s = x.size();
+                let image = if image.size()[2..] == s[2..] {
+                    image.shallow_clone()
+                } else {
+                    upsample_to(image, s[2], s[3])
+                };
+                x = Tensor::cat(&[&x, &image.to_kind(x.kind())], 1);
             }
             x = self.fuse[i].forward(&x).elu();
         }
@@ -222,14 +243,15 @@ impl Oracle {
                 p / "depth_decoder",
                 &cfg.rgb_channels,
                 &cfg.decoder_channels,
+                cfg.decoder_image_skip,
             ),
         }
     }
 
     /// Disparity logit of images B x 3 x H x W (values in [0, 1]).
     pub fn forward(&self, image: &Tensor) -> Tensor {
-        self.decoder
-            .forward(&self.encoder.forward(&normalise(image)))
+        let image = normalise(image);
+        self.decoder.forward(&self.encoder.forward(&image), &image)
     }
 }
 
@@ -597,6 +619,7 @@ impl DeFNet {
                 p / "depth_decoder",
                 &cfg.rgb_channels,
                 &cfg.decoder_channels,
+                cfg.decoder_image_skip,
             ),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",
@@ -615,16 +638,18 @@ impl DeFNet {
         self.flow_encoder.forward(&(flow / 10.0))
     }
 
-    /// Forecast from the window's RGB features and flow features (oldest first).
+    /// Forecast from the window's RGB features and flow features (oldest first); `image_t`
+    /// is frame t's normalised image (read only with [`ModelConfig::decoder_image_skip`]).
     pub fn forward(
         &self,
         rgb: &[Vec<Tensor>],
         flow: &[Vec<Tensor>],
+        image_t: &Tensor,
         height: i64,
         width: i64,
     ) -> DeFNetOutput {
         let feats = self.rgb_forecaster.forward(rgb);
-        let logit = self.depth_decoder.forward(&feats);
+        let logit = self.depth_decoder.forward(&feats, image_t);
         if !self.use_flow {
             let s = logit.size();
             return DeFNetOutput {

@@ -120,6 +120,12 @@ pub struct TrainOptions {
     /// mean pulled it near). Files from before it: off.
     #[serde(default)]
     pub prior_automask: bool,
+    /// Oracle stage: the depth decoder's last stage also sees the image
+    /// ([`ModelConfig::decoder_image_skip`]); the forecasters inherit it from their Oracle.
+    /// With `init` from an Oracle without it, the new input channels start at zero, so the
+    /// start is that Oracle exactly.
+    #[serde(default)]
+    pub decoder_image_skip: bool,
     /// Oracle stage: start from the weights in this file (every variable whose name and shape
     /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
     /// fine-tune the shipped Oracle on drives of your own.
@@ -230,6 +236,7 @@ impl TrainOptions {
             prior_depth: Some(DEFAULT_PRIOR_DEPTH),
             prior_weight: DEFAULT_PRIOR_WEIGHT,
             prior_automask: false,
+            decoder_image_skip: false,
             init: None,
             pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
             pose_flow: true,
@@ -501,17 +508,30 @@ pub fn copy_matching(dst: &nn::VarStore, src: &nn::VarStore) -> usize {
 }
 
 /// Copies each named tensor of `src` onto the variable of `dst` with that name and shape;
-/// returns how many.
+/// returns how many. A conv weight of `dst` with more input channels than `src`'s (a new
+/// skip input, e.g. [`ModelConfig::decoder_image_skip`]) takes `src` in its first channels
+/// and zeros in the rest, so the grown layer computes what the old one did.
 fn copy_named(dst: &nn::VarStore, src: impl IntoIterator<Item = (String, Tensor)>) -> usize {
     let src: std::collections::HashMap<String, Tensor> = src.into_iter().collect();
     let mut n = 0;
     tch::no_grad(|| {
         for (name, mut v) in dst.variables() {
-            if let Some(s) = src.get(&name) {
-                if s.size() == v.size() {
-                    v.copy_(s);
-                    n += 1;
-                }
+            let Some(s) = src.get(&name) else {
+                continue;
+            };
+            let (ss, vs) = (s.size(), v.size());
+            if ss == vs {
+                v.copy_(s);
+                n += 1;
+            } else if ss.len() == 4
+                && vs.len() == 4
+                && ss[0] == vs[0]
+                && ss[2..] == vs[2..]
+                && ss[1] < vs[1]
+            {
+                let _ = v.zero_();
+                v.narrow(1, 0, ss[1]).copy_(s);
+                n += 1;
             }
         }
     });
@@ -585,7 +605,8 @@ pub fn train(
     let (oracle_vs, oracle, cfg) = match &opt.stage {
         Stage::Oracle => {
             let vs = nn::VarStore::new(device);
-            let cfg = ModelConfig::of(opt.preset, 0);
+            let mut cfg = ModelConfig::of(opt.preset, 0);
+            cfg.decoder_image_skip |= opt.decoder_image_skip;
             let o = Oracle::new(&vs.root(), &cfg);
             (vs, o, cfg)
         }
@@ -745,18 +766,21 @@ pub fn train(
             }
             Some(net) => {
                 let idx: Vec<Vec<usize>> = batch.iter().map(|(_, t, _)| window(&cfg, *t)).collect();
-                let rgb: Vec<Vec<Tensor>> = (0..cfg.window)
+                let images: Vec<Tensor> = (0..cfg.window)
                     .map(|w| {
-                        let img = stack(
+                        normalise(&stack(
                             &batch
                                 .iter()
                                 .zip(&idx)
                                 .map(|((s, _, _), ix)| &seqs[*s].frames[ix[w]].image)
                                 .collect::<Vec<_>>(),
                             device,
-                        );
-                        tch::no_grad(|| oracle.encoder.forward(&normalise(&img)))
+                        ))
                     })
+                    .collect();
+                let rgb: Vec<Vec<Tensor>> = images
+                    .iter()
+                    .map(|img| tch::no_grad(|| oracle.encoder.forward(img)))
                     .collect();
                 let flow: Vec<Vec<Tensor>> = (0..cfg.window)
                     .map(|w| {
@@ -771,7 +795,7 @@ pub fn train(
                         net.encode_flow(&noisy_flow(&f, opt.flow_noise))
                     })
                     .collect();
-                let out = net.forward(&rgb, &flow, cfg.height, cfg.width);
+                let out = net.forward(&rgb, &flow, &images[cfg.window - 1], cfg.height, cfg.width);
                 let b: Vec<(usize, usize, [usize; 2])> =
                     batch.iter().map(|(s, t, src)| (*s, t + k, *src)).collect();
                 let (mut loss, terms) = view_synthesis_loss(
@@ -790,10 +814,11 @@ pub fn train(
                             .collect::<Vec<_>>(),
                         device,
                     );
-                    let teacher_feats =
-                        tch::no_grad(|| oracle.encoder.forward(&normalise(&future)));
+                    let future = normalise(&future);
+                    let teacher_feats = tch::no_grad(|| oracle.encoder.forward(&future));
                     if opt.distill > 0.0 {
-                        let teacher = tch::no_grad(|| oracle.decoder.forward(&teacher_feats));
+                        let teacher =
+                            tch::no_grad(|| oracle.decoder.forward(&teacher_feats, &future));
                         loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
                     }
                     if opt.feature_loss > 0.0 {
