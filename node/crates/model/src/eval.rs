@@ -977,6 +977,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn sky_published_as_a_surface_is_split_at_the_skyline() {
+        // 8 x 1: a surface in column 0, sky in 1..8, all published at 10 m. The sky within
+        // SKYLINE_PX (2) columns of the surface is the skyline's: columns 1 and 2.
+        let mut gt = vec![f32::INFINITY; 8];
+        gt[0] = 20.0;
+        let mut p = PlannerView::default();
+        p.add(&gt, &[10.0; 8], (8, 1), [4.0, 4.0, 4.0, 0.5]);
+        assert_eq!((p.sky_pixels, p.sky_as_surface), (7, 7));
+        assert_eq!(p.sky_as_surface_at_skyline, SKYLINE_PX);
+        assert_eq!((p.surface_pixels, p.surface_as_sky), (1, 0));
+    }
+
+    #[test]
     fn breakdown_by_hand() {
         // A 1x4 image on the optical axis row (cy = 0): nothing there is road (a point on
         // the axis is 1.65 m above the ground). Then a 2x1 image whose second row, at
