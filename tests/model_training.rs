@@ -321,6 +321,7 @@ fn shipped_weights_forecast_the_bundled_drive() {
 fn shipped_learned_pose_net_follows_the_bundled_drives_odometry() {
     let check = defnet_model::eval::pose_check(
         &common::repo().join("bags/sample"),
+        "test",
         &common::repo()
             .join("models/learned/oracle.safetensors")
             .into(),

@@ -476,11 +476,11 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.data.display()
     );
     print!("{}", ev.markdown());
-    if let Some(p) = defnet_model::eval::pose_check(&args.data, &weights.oracle())? {
+    if let Some(p) = defnet_model::eval::pose_check(&args.data, &args.split, &weights.oracle())? {
         println!(
-            "\nLearned pose net against /tf on {} test frame pairs: translation direction cos {:.3}, \
+            "\nLearned pose net against /tf on {} {} frame pairs: translation direction cos {:.3}, \
              scale |t| / |t_tf| {:.3} (median; spread {:.2})",
-            p.pairs, p.direction_cos, p.scale, p.scale_spread
+            p.pairs, args.split, p.direction_cos, p.scale, p.scale_spread
         );
     }
     if let Some(path) = args.json {

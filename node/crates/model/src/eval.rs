@@ -808,7 +808,7 @@ pub fn evaluate(
 /// How a learned pose net's frame-to-frame motion compares with the bags' /tf.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub struct PoseCheck {
-    /// Consecutive test frame pairs compared (the camera moved more than 5 cm).
+    /// Consecutive frame pairs compared (the camera moved more than 5 cm).
     pub pairs: usize,
     /// Mean cosine between the predicted and the /tf translation direction (1: same).
     pub direction_cos: f64,
@@ -818,9 +818,10 @@ pub struct PoseCheck {
     pub scale_spread: f64,
 }
 
-/// [`PoseCheck`] of the pose net saved with a learned-pose Oracle, on the test split of
-/// `data`; `None` for odometry-trained Oracles or test drives without /tf.
-pub fn pose_check(data: &Path, oracle_path: &WeightFile) -> Result<Option<PoseCheck>> {
+/// [`PoseCheck`] of the pose net saved with a learned-pose Oracle, on `split` of `data` (the
+/// split `eval` scores, so that choosing on val never reads test); `None` for
+/// odometry-trained Oracles or drives without /tf.
+pub fn pose_check(data: &Path, split: &str, oracle_path: &WeightFile) -> Result<Option<PoseCheck>> {
     use super::train::{load_pose_net, pair_flow};
     let o = load_checkpoint(oracle_path)?;
     if o.options.pose_source != PoseSource::Learned {
@@ -828,7 +829,7 @@ pub fn pose_check(data: &Path, oracle_path: &WeightFile) -> Result<Option<PoseCh
     }
     let net = load_pose_net(oracle_path, tch::Device::Cpu)?;
     let (mut cos, mut ratios) = (Vec::new(), Vec::new());
-    for bag in dataset_bags(data, "test")? {
+    for bag in dataset_bags(data, split)? {
         let seq = load_sequence(&bag, &o.config, DepthLabels::Never)?;
         tch::no_grad(|| {
             for t in 1..seq.frames.len() {
