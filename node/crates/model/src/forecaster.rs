@@ -184,6 +184,10 @@ impl Forecaster {
 
     fn forecast(&self, frames: &[&Cached]) -> Vec<Forecast> {
         let (h, w) = (self.config.height, self.config.width);
+        // No window, no forecast (both callers pass a full one).
+        let Some(latest) = frames.last().map(|c| &c.image) else {
+            return Vec::new();
+        };
         self.heads
             .iter()
             .enumerate()
@@ -196,8 +200,7 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                let latest = frames[frames.len() - 1];
-                let out = head.net.forward(&rgb, &flow, &latest.image, h, w);
+                let out = head.net.forward(&rgb, &flow, latest, h, w);
                 let depth = logit_to_depth(
                     &out.logit.to_kind(Kind::Float),
                     self.config.min_depth,

@@ -620,6 +620,8 @@ pub fn train(
     oracle.encoder.set_train(opt.stage == Stage::Oracle);
     // The pose net lives in the Oracle's file: trained with it, frozen for the forecasters.
     let mut opt = opt.clone();
+    // The config holds it (the Oracle's, for a forecaster): the saved options then agree.
+    opt.decoder_image_skip = cfg.decoder_image_skip;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
