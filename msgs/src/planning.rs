@@ -70,6 +70,61 @@ pub fn nearest_obstacle(
     intrinsics: [f64; 4],
     corridor: &Corridor,
 ) -> Result<Option<f64>, PlanningError> {
+    let mut points = corridor_points(depth, width, height, intrinsics, corridor)?;
+    let n = corridor.min_pixels.max(1);
+    if points.len() < n {
+        return Ok(None);
+    }
+    points.select_nth_unstable_by(n - 1, |a, b| a.1.total_cmp(&b.1));
+    Ok(Some(points[n - 1].1))
+}
+
+/// Where a depth pixel lies against `corridor`, from its back-projected point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Placement {
+    /// No return within the corridor's range (+inf, NaN, <= 0 or beyond `max_range_m`).
+    NoReturn,
+    /// Lower than `min_height_m` above the ground: road.
+    Ground,
+    /// Inside the corridor: an obstacle.
+    Corridor,
+    /// Beside the corridor or above `max_height_m`.
+    Outside,
+}
+
+/// Where pixel (`u`, `v`) at depth `z` (metres along the optical axis) lies against
+/// `corridor`, with intrinsics `[fx, fy, cx, cy]` (checked by the caller).
+pub fn placement(
+    u: usize,
+    v: usize,
+    z: f64,
+    intrinsics: [f64; 4],
+    corridor: &Corridor,
+) -> Placement {
+    if !(z.is_finite() && z > 0.0 && z <= corridor.max_range_m) {
+        return Placement::NoReturn;
+    }
+    let [fx, fy, cx, cy] = intrinsics;
+    let x = (u as f64 - cx) / fx * z;
+    let above_ground = corridor.camera_height_m - (v as f64 - cy) / fy * z;
+    if above_ground < corridor.min_height_m {
+        Placement::Ground
+    } else if x.abs() <= corridor.width_m / 2.0 && above_ground <= corridor.max_height_m {
+        Placement::Corridor
+    } else {
+        Placement::Outside
+    }
+}
+
+/// Every pixel of `depth` inside `corridor`: (row-major index, depth in metres). Checks its
+/// input as [`nearest_obstacle`] does.
+pub fn corridor_points(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    intrinsics: [f64; 4],
+    corridor: &Corridor,
+) -> Result<Vec<(usize, f64)>, PlanningError> {
     check_intrinsics(intrinsics)?;
     let expected = width.checked_mul(height);
     if expected != Some(depth.len()) {
@@ -88,31 +143,14 @@ pub fn nearest_obstacle(
     {
         return Err(PlanningError::Corridor(*c));
     }
-    let [fx, fy, cx, cy] = intrinsics;
-    let mut zs: Vec<f64> = Vec::new();
-    for v in 0..height {
-        let ry = (v as f64 - cy) / fy;
-        for u in 0..width {
-            let z = depth[v * width + u] as f64;
-            if !(z.is_finite() && z > 0.0 && z <= corridor.max_range_m) {
-                continue;
-            }
-            let x = (u as f64 - cx) / fx * z;
-            let above_ground = corridor.camera_height_m - ry * z;
-            if x.abs() <= corridor.width_m / 2.0
-                && above_ground >= corridor.min_height_m
-                && above_ground <= corridor.max_height_m
-            {
-                zs.push(z);
-            }
+    let mut points = Vec::new();
+    for (i, &z) in depth.iter().enumerate() {
+        let z = z as f64;
+        if placement(i % width, i / width, z, intrinsics, c) == Placement::Corridor {
+            points.push((i, z));
         }
     }
-    if zs.len() < corridor.min_pixels.max(1) {
-        return Ok(None);
-    }
-    let i = corridor.min_pixels.max(1) - 1;
-    zs.select_nth_unstable_by(i, f64::total_cmp);
-    Ok(Some(zs[i]))
+    Ok(points)
 }
 
 /// Time to collision from successive nearest-obstacle distances.

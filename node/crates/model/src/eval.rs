@@ -440,6 +440,25 @@ pub struct PlannerView {
     /// Pixels of real surfaces nearer than 80 m, and those published as +inf.
     pub surface_pixels: usize,
     pub surface_as_sky: usize,
+    /// Misses: the forecast's obstacle more than 15 % nearer / farther than the true one.
+    #[serde(default)]
+    pub nearer: usize,
+    #[serde(default)]
+    pub farther: usize,
+    /// What the pixels that make a `nearer` miss's obstacle are in the true depth, by
+    /// majority of the `min_pixels` nearest: sky, road, a real obstacle in the corridor
+    /// (placed too near), or something beside or above it.
+    #[serde(default)]
+    pub nearer_from: MissCause,
+}
+
+/// What the pixels of a forecast's too-near obstacle are in the true depth.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct MissCause {
+    pub sky: usize,
+    pub ground: usize,
+    pub obstacle: usize,
+    pub outside: usize,
 }
 
 impl PlannerView {
@@ -460,6 +479,11 @@ impl PlannerView {
         self.forecasts += 1;
         self.within_15 += usize::from((p - t).abs() <= 0.15 * t);
         self.phantoms += usize::from(p < 0.5 * t);
+        self.farther += usize::from(p > 1.15 * t);
+        if p < 0.85 * t {
+            self.nearer += 1;
+            self.nearer_from.add(gt, pred, w, h, intr, &c);
+        }
         let near_surface = |i: usize| {
             let (x, y) = ((i % w) as isize, (i / w) as isize);
             let r = SKYLINE_PX as isize;
@@ -493,23 +517,71 @@ impl PlannerView {
     }
 }
 
+impl MissCause {
+    /// Classifies the `min_pixels` nearest corridor pixels of `pred` by where the true depth
+    /// `gt` places them, and counts the majority (ties: sky, ground, obstacle, outside).
+    fn add(
+        &mut self,
+        gt: &[f32],
+        pred: &[f32],
+        w: usize,
+        h: usize,
+        intr: [f64; 4],
+        c: &defnet_msgs::planning::Corridor,
+    ) {
+        use defnet_msgs::planning::{corridor_points, placement, Placement};
+        let Ok(mut points) = corridor_points(pred, w, h, intr, c) else {
+            return;
+        };
+        points.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let mut n = [0usize; 4];
+        for &(i, _) in points.iter().take(c.min_pixels.max(1)) {
+            let g = gt[i] as f64;
+            let j = if g == f64::INFINITY {
+                0
+            } else {
+                match placement(i % w, i / w, g, intr, c) {
+                    Placement::Ground => 1,
+                    Placement::Corridor => 2,
+                    Placement::Outside | Placement::NoReturn => 3,
+                }
+            };
+            n[j] += 1;
+        }
+        let best = (0..4).fold(0, |b, j| if n[j] > n[b] { j } else { b });
+        *[
+            &mut self.sky,
+            &mut self.ground,
+            &mut self.obstacle,
+            &mut self.outside,
+        ][best] += 1;
+    }
+}
+
 /// Markdown of the planner's view.
 pub fn planner_markdown(planner: &BTreeMap<(String, String), PlannerView>) -> String {
     let mut s = String::from(
         "\n**Planner's view** (nearest obstacle in the 2 m corridor, metric scale, against the \
          same on the true depth at the target time; sky: true +inf pixels published nearer \
          than 80 m, of them within 2 px of a true surface, and surfaces nearer than 80 m published \
-         as +inf)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky |\n|---|---|---|---|---|---|---|---|\n",
+         as +inf; misses: the forecast's obstacle > 15 % nearer / farther than the true one, \
+         and what the true depth has where the forecast puts a too-near obstacle)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky | nearer / farther | nearer from sky / road / obstacle / beside |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((k, method), p) in planner {
         s += &format!(
-            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.2} | {:.4} |\n",
+            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.2} | {:.4} | {} / {} | {} / {} / {} / {} |\n",
             p.forecasts,
             p.within_fraction(),
             p.phantoms,
             p.sky_as_surface as f64 / p.sky_pixels.max(1) as f64,
             p.sky_as_surface_at_skyline as f64 / p.sky_as_surface.max(1) as f64,
             p.surface_as_sky as f64 / p.surface_pixels.max(1) as f64,
+            p.nearer,
+            p.farther,
+            p.nearer_from.sky,
+            p.nearer_from.ground,
+            p.nearer_from.obstacle,
+            p.nearer_from.outside,
         );
     }
     s
@@ -988,6 +1060,75 @@ mod tests {
         assert_eq!((p.sky_pixels, p.sky_as_surface), (7, 7));
         assert_eq!(p.sky_as_surface_at_skyline, SKYLINE_PX);
         assert_eq!((p.surface_pixels, p.surface_as_sky), (1, 0));
+    }
+
+    #[test]
+    fn planner_misses_are_traced_to_what_the_truth_has_there() {
+        // A flat road 1.65 m below the camera and a wall 12 m ahead in the centre columns.
+        let (w, h) = (64usize, 32usize);
+        let intr = [32.0, 32.0, 31.5, 15.5];
+        let mut gt = vec![f32::INFINITY; w * h];
+        for v in 16..h {
+            for u in 0..w {
+                gt[v * w + u] = (32.0 * 1.65 / (v as f64 - 15.5)) as f32;
+            }
+        }
+        for v in 0..h {
+            for u in 28..36 {
+                gt[v * w + u] = gt[v * w + u].min(12.0);
+            }
+        }
+        let mut p = PlannerView::default();
+        p.add(&gt, &gt, (w as u32, h as u32), intr);
+        assert_eq!((p.within_15, p.nearer, p.farther), (1, 0, 0));
+        // Road 4.2 m ahead (rows 28-29) published at 2 m rises 0.87 m above the ground: a
+        // phantom made of road.
+        let mut pred = gt.clone();
+        for v in 28..30 {
+            for u in 30..32 {
+                pred[v * w + u] = 2.0;
+            }
+        }
+        p.add(&gt, &pred, (w as u32, h as u32), intr);
+        assert_eq!((p.nearer, p.phantoms), (1, 1));
+        assert_eq!(
+            p.nearer_from,
+            MissCause {
+                ground: 1,
+                ..MissCause::default()
+            }
+        );
+        // Sky beside the wall (rows 12-13, columns 20-21) published at 2 m: 1.9 m up and
+        // 0.7 m left of the axis, a phantom made of sky.
+        let mut sky = gt.clone();
+        for v in 12..14 {
+            for u in 20..22 {
+                sky[v * w + u] = 2.0;
+            }
+        }
+        p.add(&gt, &sky, (w as u32, h as u32), intr);
+        assert_eq!(
+            p.nearer_from,
+            MissCause {
+                ground: 1,
+                sky: 1,
+                ..MissCause::default()
+            }
+        );
+        // The same published at 20 m: 4.4 m up, overhead, not an obstacle.
+        let overhead: Vec<f32> = sky
+            .iter()
+            .map(|&d| if d == 2.0 { 20.0 } else { d })
+            .collect();
+        p.add(&gt, &overhead, (w as u32, h as u32), intr);
+        assert_eq!((p.nearer, p.within_15), (2, 2));
+        // The wall itself published at 20 m: a miss on the far side.
+        let pred: Vec<f32> = gt
+            .iter()
+            .map(|&d| if d == 12.0 { 20.0 } else { d })
+            .collect();
+        p.add(&gt, &pred, (w as u32, h as u32), intr);
+        assert_eq!((p.nearer, p.farther, p.forecasts), (2, 1, 5));
     }
 
     #[test]
