@@ -493,3 +493,39 @@ fn fine_tuning_starts_from_the_init_weights() {
     );
     assert!(!ok && err.contains("missing.safetensors"), "{err}");
 }
+
+#[test]
+fn a_wide_baseline_adds_a_photometric_term_and_needs_odometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
+    let first_photometric = |out: &Path| -> f64 {
+        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
+        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+        line["photometric"].as_f64().unwrap()
+    };
+    // The same seed draws the same first batch: the wide term adds its own error to it.
+    let odometry = ["--steps", "1", "--seed", "3", "--pose-source", "odometry"];
+    let base = dir.path().join("base");
+    let (ok, err) = train_oracle(&full, &base, &odometry);
+    assert!(ok, "{err}");
+    let wide = dir.path().join("wide");
+    let (ok, err) = train_oracle(
+        &full,
+        &wide,
+        &[&odometry[..], &["--wide-baseline", "3"]].concat(),
+    );
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&wide)["options"]["wide_baseline"], 3);
+    let (b, w) = (first_photometric(&base), first_photometric(&wide));
+    assert!(
+        b > 0.0 && w > 1.2 * b,
+        "photometric without {b}, with the wide term {w}"
+    );
+    // Learned poses: refused, naming the option.
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("learned"),
+        &["--steps", "1", "--wide-baseline", "3"],
+    );
+    assert!(!ok && err.contains("wide_baseline"), "{err}");
+}

@@ -600,6 +600,10 @@ struct TrainArgs {
     /// (DIS on their images with the node's `flow.*` defaults), as the node will see it.
     #[arg(long, value_enum, default_value = "topic")]
     flow: defnet_flow::FlowSource,
+    /// Odometry poses: add a photometric term with sources this many frames from the target
+    /// (more parallax for far things and the focus of expansion); 0 turns it off.
+    #[arg(long, default_value_t = 0)]
+    wide_baseline: usize,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -631,6 +635,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.prior_weight = args.prior_weight;
         o.prior_automask = args.prior_automask;
         o.decoder_image_skip = args.decoder_image_skip;
+        o.wide_baseline = args.wide_baseline;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

@@ -172,6 +172,14 @@ pub struct TrainOptions {
     /// Files from before it: the topic.
     #[serde(default = "topic_flow")]
     pub flow_source: FlowSource,
+    /// Odometry poses: a second photometric term with the target's neighbours this many
+    /// frames away (its own per-pixel minimum and automask), added with the first one's
+    /// weight. Far things and things near the focus of expansion move under a pixel
+    /// between neighbouring frames, whatever their depth; N frames give them N times the
+    /// parallax. Sources beyond a drive's ends are clamped to its first or last frame.
+    /// 0: off (files from before it).
+    #[serde(default)]
+    pub wide_baseline: usize,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -250,6 +258,7 @@ impl TrainOptions {
                 0.0
             },
             flow_source: FlowSource::Topic,
+            wide_baseline: 0,
             resume: false,
         }
     }
@@ -388,6 +397,56 @@ fn view_synthesis_loss(
         &opt.weights,
         opt.automask,
     );
+    let mut photo = photo;
+    if opt.wide_baseline > 0 && pose.is_none() {
+        let n = opt.wide_baseline;
+        let wide: Vec<[usize; 2]> = batch
+            .iter()
+            .map(|(s, t, _)| [t.saturating_sub(n), (t + n).min(seqs[*s].frames.len() - 1)])
+            .collect();
+        let sources: Vec<Tensor> = (0..2)
+            .map(|i| {
+                stack(
+                    &batch
+                        .iter()
+                        .zip(&wide)
+                        .map(|((s, _, _), src)| &seqs[*s].frames[src[i]].image)
+                        .collect::<Vec<_>>(),
+                    device,
+                )
+            })
+            .collect();
+        let poses: Vec<Tensor> = (0..2)
+            .map(|i| {
+                Tensor::stack(
+                    &batch
+                        .iter()
+                        .zip(&wide)
+                        .map(|((s, t, _), src)| {
+                            relative_pose(&seqs[*s], src[i], *t)
+                                .expect("training checked that every sequence has poses")
+                        })
+                        .collect::<Vec<_>>(),
+                    0,
+                )
+                .to_device(device)
+            })
+            .collect();
+        let views = Views {
+            target: &target,
+            sources: &sources,
+            t_source_target: &poses,
+            k: &k,
+        };
+        let (wide_photo, _) = pyramid_photometric_loss(
+            &views,
+            &depth,
+            opt.pyramid_levels,
+            &opt.weights,
+            opt.automask,
+        );
+        photo = photo + wide_photo;
+    }
     let smooth = smoothness(&logit.sigmoid(), &target);
     // Keeps the sigmoid out of saturation early on (without it the disparity sigmoid saturated
     // to the near end in training from scratch), around a plausible depth: a
@@ -659,6 +718,10 @@ pub fn train(
         opt.flow_robust_px > 0.0,
         "flow_robust_px must be positive pixels, got {}",
         opt.flow_robust_px
+    );
+    anyhow::ensure!(
+        opt.wide_baseline == 0 || opt.pose_source == PoseSource::Odometry,
+        "wide_baseline needs odometry poses: the pose net is trained on neighbouring frames"
     );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
