@@ -110,7 +110,7 @@ fn true_depth_and_pose_explain_the_next_frame() {
             t_source_target: &poses,
             k: &p.k,
         };
-        pyramid_photometric_loss(&views, &p.depth, 3, &w, true)
+        pyramid_photometric_loss(&views, &p.depth, 3, &w, true, false)
             .0
             .double_value(&[])
     };
@@ -135,7 +135,7 @@ fn gradients_reach_depth_and_pose() {
         t_source_target: &poses,
         k: &p.k,
     };
-    let (loss, _) = pyramid_photometric_loss(&views, &depth, 2, &w, false);
+    let (loss, _) = pyramid_photometric_loss(&views, &depth, 2, &w, false, false);
     loss.backward();
     let gd = depth.grad().abs().sum(Kind::Float).double_value(&[]);
     let gp = pose.grad().abs().sum(Kind::Float).double_value(&[]);

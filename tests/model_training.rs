@@ -495,7 +495,7 @@ fn fine_tuning_starts_from_the_init_weights() {
 }
 
 #[test]
-fn a_wide_baseline_adds_a_photometric_term_and_needs_odometry() {
+fn a_wide_baseline_and_the_out_of_view_mask_change_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
     let first_photometric = |out: &Path| -> f64 {
@@ -520,6 +520,22 @@ fn a_wide_baseline_adds_a_photometric_term_and_needs_odometry() {
     assert!(
         b > 0.0 && w > 1.2 * b,
         "photometric without {b}, with the wide term {w}"
+    );
+    // Driving forward, the next frame loses the image's edges: with the mask those samples
+    // no longer score against the border-padded edge, so the first batch's term changes.
+    let masked = dir.path().join("masked");
+    let (ok, err) = train_oracle(
+        &full,
+        &masked,
+        &[&odometry[..], &["--mask-out-of-view"]].concat(),
+    );
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&masked)["options"]["mask_out_of_view"], true);
+    assert_eq!(oracle_json(&base)["options"]["mask_out_of_view"], false);
+    let m = first_photometric(&masked);
+    assert!(
+        m > 0.0 && (m - b).abs() > 1e-6 * b,
+        "without {b}, masked {m}"
     );
     // Learned poses: refused, naming the option.
     let (ok, err) = train_oracle(

@@ -604,6 +604,10 @@ struct TrainArgs {
     /// (more parallax for far things and the focus of expansion); 0 turns it off.
     #[arg(long, default_value_t = 0)]
     wide_baseline: usize,
+    /// Leave photometric samples that fall outside their source image out of the loss
+    /// (instead of scoring them against the border-padded edge).
+    #[arg(long)]
+    mask_out_of_view: bool,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -636,6 +640,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.prior_automask = args.prior_automask;
         o.decoder_image_skip = args.decoder_image_skip;
         o.wide_baseline = args.wide_baseline;
+        o.mask_out_of_view = args.mask_out_of_view;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

@@ -78,25 +78,52 @@ pub fn photometric_error(pred: &Tensor, target: &Tensor, w: &LossWeights) -> Ten
     l1 * w.l1 + dssim * w.ssim
 }
 
+/// Added to the reprojection error of a sample that falls outside its source image (or
+/// behind its camera): larger than any photometric error (at most `l1 + ssim` = 1), so the
+/// minimum takes another source where one sees the pixel.
+pub const OUT_OF_VIEW_PENALTY: f64 = 2.0;
+
 /// Per-pixel minimum over sources of the reprojection error (B x 1 x H x W), and with
 /// `automask` the mask of pixels where some warped source beats every unwarped source (pixels
 /// that move with the camera, or a still camera, are left out: their minimum is the unwarped
 /// error, which carries no gradient).
+///
+/// With `valid` (per warped source, B x 1 x H x W, 1 where the sample lands inside the
+/// source image) a sample outside its source does not compete in the minimum: border
+/// padding would otherwise score it against the clamped edge column, a colour the depth can
+/// match by moving the sample further out. Pixels no source sees are left out of the loss
+/// (returned as 0 in the mask, their error as 0 without the automask).
 pub fn min_reprojection(
     target: &Tensor,
     warped: &[Tensor],
     sources: &[Tensor],
     w: &LossWeights,
     automask: bool,
+    valid: Option<&[Tensor]>,
 ) -> (Tensor, Tensor) {
     let reproj: Vec<Tensor> = warped
         .iter()
-        .map(|x| photometric_error(x, target, w))
+        .enumerate()
+        .map(|(i, x)| {
+            let e = photometric_error(x, target, w);
+            match valid {
+                Some(v) => e + (1.0 - &v[i]) * OUT_OF_VIEW_PENALTY,
+                None => e,
+            }
+        })
         .collect();
     let reproj = Tensor::cat(&reproj, 1);
+    let seen = valid.map(|v| {
+        Tensor::cat(v, 1)
+            .amax([1i64].as_slice(), true)
+            .to_kind(Kind::Float)
+    });
     if !automask {
         let (min, _) = reproj.min_dim(1, true);
-        return (min, Tensor::ones_like(&reproj.narrow(1, 0, 1)));
+        return match seen {
+            Some(seen) => (min * &seen, seen),
+            None => (min, Tensor::ones_like(&reproj.narrow(1, 0, 1))),
+        };
     }
     // A tiny offset breaks exact ties in favour of the reprojection, deterministically.
     let identity: Vec<Tensor> = sources
@@ -105,6 +132,7 @@ pub fn min_reprojection(
         .collect();
     let combined = Tensor::cat(&[Tensor::cat(&identity, 1), reproj], 1);
     let (min, idx) = combined.min_dim(1, true);
+    // A pixel no source sees has its identity error as the minimum (below the penalty).
     let mask = idx.ge(sources.len() as i64).to_kind(Kind::Float);
     (min, mask)
 }
@@ -148,13 +176,15 @@ pub struct Views<'a> {
 /// Photometric loss of the target synthesised from the sources with `depth` (the target's,
 /// B x 1 x H x W, metres), averaged over an average-pooled image pyramid (`levels` >= 1; level
 /// l at 1/2^l resolution, K rescaled): the widened basin helps optimisation early on.
-/// Returns (loss, automask of level 0).
+/// With `mask_out_of_view`, samples outside their source are left out of the minimum
+/// ([`min_reprojection`]). Returns (loss, automask of level 0).
 pub fn pyramid_photometric_loss(
     views: &Views,
     depth: &Tensor,
     levels: usize,
     w: &LossWeights,
     automask: bool,
+    mask_out_of_view: bool,
 ) -> (Tensor, Tensor) {
     let mut total = Tensor::zeros([], (Kind::Float, views.target.device()));
     let mut mask0 = None;
@@ -175,12 +205,13 @@ pub fn pyramid_photometric_loss(
             scale_intrinsics(views.k, f),
         );
         let srcs: Vec<Tensor> = views.sources.iter().map(down).collect();
-        let warped: Vec<Tensor> = srcs
+        let (warped, valid): (Vec<Tensor>, Vec<Tensor>) = srcs
             .iter()
             .zip(views.t_source_target)
-            .map(|(s, t)| inverse_warp(s, &dep, t, &kl).0)
-            .collect();
-        let (min, mask) = min_reprojection(&tgt, &warped, &srcs, w, automask);
+            .map(|(s, t)| inverse_warp(s, &dep, t, &kl))
+            .unzip();
+        let valid = mask_out_of_view.then_some(&valid[..]);
+        let (min, mask) = min_reprojection(&tgt, &warped, &srcs, w, automask, valid);
         total += min.mean(Kind::Float);
         mask0.get_or_insert(mask);
     }
@@ -229,6 +260,7 @@ mod tests {
             &[target.shallow_clone()],
             &LossWeights::monodepth2(),
             true,
+            None,
         );
         assert_eq!(mask.sum(Kind::Float).double_value(&[]), 0.0);
         // A warp that reproduces the target beats an unrelated unwarped source everywhere.
@@ -238,9 +270,55 @@ mod tests {
             &[other],
             &LossWeights::monodepth2(),
             true,
+            None,
         );
         assert_eq!(mask.sum(Kind::Float).double_value(&[]), 64.0);
         assert!(min.max().double_value(&[]) < 1e-6);
+    }
+
+    #[test]
+    fn samples_outside_their_source_do_not_compete() {
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let w = LossWeights::monodepth2();
+        let target = Tensor::rand([1, 3, 8, 8], opts);
+        let other = Tensor::rand([1, 3, 8, 8], opts);
+        // Source 0 reproduces the target, but in the left half its samples left the image
+        // (what border padding gives); source 1 is unrelated and sees all but the top-left
+        // 2x2 corner, which no source sees.
+        let v0 = Tensor::ones([1, 1, 8, 8], opts);
+        let _ = v0.narrow(3, 0, 4).fill_(0.0);
+        let v1 = Tensor::ones([1, 1, 8, 8], opts);
+        let _ = v1.narrow(2, 0, 2).narrow(3, 0, 2).fill_(0.0);
+        let warped = [target.shallow_clone(), other.shallow_clone()];
+        let valid = [v0, v1];
+        let (unmasked, _) = min_reprojection(&target, &warped, &[], &w, false, None);
+        assert!(unmasked.max().double_value(&[]) < 1e-6);
+        let (min, seen) = min_reprojection(&target, &warped, &[], &w, false, Some(&valid));
+        assert_eq!(seen.sum(Kind::Float).double_value(&[]), 60.0);
+        assert!(min.narrow(3, 4, 4).max().double_value(&[]) < 1e-6);
+        let left = min.narrow(2, 2, 6).narrow(3, 0, 4);
+        let expected = photometric_error(&other, &target, &w)
+            .narrow(2, 2, 6)
+            .narrow(3, 0, 4);
+        assert!((left - &expected).abs().max().double_value(&[]) < 1e-6);
+        assert!(expected.min().double_value(&[]) > 0.0);
+        assert_eq!(
+            min.narrow(2, 0, 2)
+                .narrow(3, 0, 2)
+                .abs()
+                .sum(Kind::Float)
+                .double_value(&[]),
+            0.0
+        );
+        // With the automask the unseen corner falls to the unwarped source: left out.
+        let still = [Tensor::rand([1, 3, 8, 8], opts)];
+        let (_, mask) = min_reprojection(&target, &warped, &still, &w, true, Some(&valid));
+        let corner = mask.narrow(2, 0, 2).narrow(3, 0, 2);
+        assert_eq!(corner.sum(Kind::Float).double_value(&[]), 0.0);
+        assert_eq!(
+            mask.narrow(3, 4, 4).sum(Kind::Float).double_value(&[]),
+            32.0
+        );
     }
 
     #[test]

@@ -180,6 +180,11 @@ pub struct TrainOptions {
     /// 0: off (files from before it).
     #[serde(default)]
     pub wide_baseline: usize,
+    /// Leave samples that fall outside their source image out of the photometric minimum
+    /// (and pixels no source sees out of the loss), instead of scoring them against the
+    /// border-padded edge. Off: files from before it.
+    #[serde(default)]
+    pub mask_out_of_view: bool,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -259,6 +264,7 @@ impl TrainOptions {
             },
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
+            mask_out_of_view: false,
             resume: false,
         }
     }
@@ -294,6 +300,49 @@ fn stack(ts: &[&Tensor], device: tch::Device) -> Tensor {
     Tensor::stack(ts, 0).to_device(device)
 }
 
+/// Source images 0 and 1 of a batch of (sequence, target frame, [source frames]), each
+/// stacked B x 3 x H x W on `device`.
+fn source_images(
+    seqs: &[Sequence],
+    batch: &[(usize, usize, [usize; 2])],
+    device: tch::Device,
+) -> Vec<Tensor> {
+    (0..2)
+        .map(|i| {
+            stack(
+                &batch
+                    .iter()
+                    .map(|(s, _, src)| &seqs[*s].frames[src[i]].image)
+                    .collect::<Vec<_>>(),
+                device,
+            )
+        })
+        .collect()
+}
+
+/// `T_source_target` from the drives' odometry for sources 0 and 1 of a batch, B x 4 x 4.
+fn odometry_poses(
+    seqs: &[Sequence],
+    batch: &[(usize, usize, [usize; 2])],
+    device: tch::Device,
+) -> Vec<Tensor> {
+    (0..2)
+        .map(|i| {
+            Tensor::stack(
+                &batch
+                    .iter()
+                    .map(|(s, t, src)| {
+                        relative_pose(&seqs[*s], src[i], *t)
+                            .expect("training checked that every sequence has poses")
+                    })
+                    .collect::<Vec<_>>(),
+                0,
+            )
+            .to_device(device)
+        })
+        .collect()
+}
+
 /// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses.
 fn view_synthesis_loss(
     seqs: &[Sequence],
@@ -311,38 +360,11 @@ fn view_synthesis_loss(
             .collect::<Vec<_>>(),
         device,
     );
-    let sources: Vec<Tensor> = (0..2)
-        .map(|i| {
-            stack(
-                &batch
-                    .iter()
-                    .map(|(s, _, src)| &seqs[*s].frames[src[i]].image)
-                    .collect::<Vec<_>>(),
-                device,
-            )
-        })
-        .collect();
-    let odometry = || -> Vec<Tensor> {
-        (0..2)
-            .map(|i| {
-                Tensor::stack(
-                    &batch
-                        .iter()
-                        .map(|(s, t, src)| {
-                            relative_pose(&seqs[*s], src[i], *t)
-                                .expect("training checked that every sequence has poses")
-                        })
-                        .collect::<Vec<_>>(),
-                    0,
-                )
-                .to_device(device)
-            })
-            .collect()
-    };
+    let sources = source_images(seqs, batch, device);
     // Learned: T_source_target from the pose net, with L_pc between the past and the future
     // step while the pose net trains (the sources are target-1 and target+1).
     let (poses, pc) = match pose {
-        None => (odometry(), None),
+        None => (odometry_poses(seqs, batch, device), None),
         Some((net, trains)) => {
             let flows: Vec<Option<Tensor>> = (0..2)
                 .map(|i| {
@@ -384,68 +406,35 @@ fn view_synthesis_loss(
     } else {
         depth
     };
-    let views = Views {
-        target: &target,
-        sources: &sources,
-        t_source_target: &poses,
-        k: &k,
-    };
-    let (photo, mask) = pyramid_photometric_loss(
-        &views,
-        &depth,
-        opt.pyramid_levels,
-        &opt.weights,
-        opt.automask,
-    );
-    let mut photo = photo;
-    if opt.wide_baseline > 0 && pose.is_none() {
-        let n = opt.wide_baseline;
-        let wide: Vec<[usize; 2]> = batch
-            .iter()
-            .map(|(s, t, _)| [t.saturating_sub(n), (t + n).min(seqs[*s].frames.len() - 1)])
-            .collect();
-        let sources: Vec<Tensor> = (0..2)
-            .map(|i| {
-                stack(
-                    &batch
-                        .iter()
-                        .zip(&wide)
-                        .map(|((s, _, _), src)| &seqs[*s].frames[src[i]].image)
-                        .collect::<Vec<_>>(),
-                    device,
-                )
-            })
-            .collect();
-        let poses: Vec<Tensor> = (0..2)
-            .map(|i| {
-                Tensor::stack(
-                    &batch
-                        .iter()
-                        .zip(&wide)
-                        .map(|((s, t, _), src)| {
-                            relative_pose(&seqs[*s], src[i], *t)
-                                .expect("training checked that every sequence has poses")
-                        })
-                        .collect::<Vec<_>>(),
-                    0,
-                )
-                .to_device(device)
-            })
-            .collect();
+    let photometric = |sources: &[Tensor], poses: &[Tensor]| {
         let views = Views {
             target: &target,
-            sources: &sources,
-            t_source_target: &poses,
+            sources,
+            t_source_target: poses,
             k: &k,
         };
-        let (wide_photo, _) = pyramid_photometric_loss(
+        pyramid_photometric_loss(
             &views,
             &depth,
             opt.pyramid_levels,
             &opt.weights,
             opt.automask,
-        );
-        photo = photo + wide_photo;
+            opt.mask_out_of_view,
+        )
+    };
+    let (mut photo, mask) = photometric(&sources, &poses);
+    if opt.wide_baseline > 0 && pose.is_none() {
+        let n = opt.wide_baseline;
+        let wide: Vec<(usize, usize, [usize; 2])> = batch
+            .iter()
+            .map(|&(s, t, _)| {
+                let last = seqs[s].frames.len() - 1;
+                (s, t, [t.saturating_sub(n), (t + n).min(last)])
+            })
+            .collect();
+        let sources = source_images(seqs, &wide, device);
+        let (wide_photo, _) = photometric(&sources, &odometry_poses(seqs, &wide, device));
+        photo += wide_photo;
     }
     let smooth = smoothness(&logit.sigmoid(), &target);
     // Keeps the sigmoid out of saturation early on (without it the disparity sigmoid saturated
