@@ -70,13 +70,29 @@ pub fn nearest_obstacle(
     intrinsics: [f64; 4],
     corridor: &Corridor,
 ) -> Result<Option<f64>, PlanningError> {
+    let points = obstacle_points(depth, width, height, intrinsics, corridor)?;
+    Ok(points.get(corridor.min_pixels.max(1) - 1).map(|&(_, z)| z))
+}
+
+/// The pixels that make [`nearest_obstacle`]'s obstacle: the `min_pixels` nearest points in
+/// `corridor` as (row-major index, depth in metres), nearest first (equal depths by index).
+/// Fewer than `min_pixels` when the corridor is clear.
+pub fn obstacle_points(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    intrinsics: [f64; 4],
+    corridor: &Corridor,
+) -> Result<Vec<(usize, f64)>, PlanningError> {
     let mut points = corridor_points(depth, width, height, intrinsics, corridor)?;
     let n = corridor.min_pixels.max(1);
-    if points.len() < n {
-        return Ok(None);
+    let order = |a: &(usize, f64), b: &(usize, f64)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
+    if points.len() > n {
+        points.select_nth_unstable_by(n - 1, order);
+        points.truncate(n);
     }
-    points.select_nth_unstable_by(n - 1, |a, b| a.1.total_cmp(&b.1));
-    Ok(Some(points[n - 1].1))
+    points.sort_unstable_by(order);
+    Ok(points)
 }
 
 /// Where a depth pixel lies against `corridor`, from its back-projected point.

@@ -467,22 +467,22 @@ impl PlannerView {
     pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
         let c = defnet_msgs::planning::Corridor::default();
         let (w, h) = (size.0 as usize, size.1 as usize);
-        let dist = |d: &[f32]| {
-            defnet_msgs::planning::nearest_obstacle(d, w, h, intr, &c)
-                .map(|o| o.unwrap_or(c.max_range_m))
-        };
+        let n = c.min_pixels.max(1);
+        let dist = |points: &[(usize, f64)]| points.get(n - 1).map_or(c.max_range_m, |p| p.1);
         // Sizes and intrinsics come from the bag's own camera_info: an error here is a bag
         // that evaluation should not score.
-        let (Ok(t), Ok(p)) = (dist(gt), dist(pred)) else {
+        let obstacle = |d: &[f32]| defnet_msgs::planning::obstacle_points(d, w, h, intr, &c);
+        let (Ok(truth), Ok(forecast)) = (obstacle(gt), obstacle(pred)) else {
             return;
         };
+        let (t, p) = (dist(&truth), dist(&forecast));
         self.forecasts += 1;
         self.within_15 += usize::from((p - t).abs() <= 0.15 * t);
         self.phantoms += usize::from(p < 0.5 * t);
         self.farther += usize::from(p > 1.15 * t);
         if p < 0.85 * t {
             self.nearer += 1;
-            self.nearer_from.add(gt, pred, w, h, intr, &c);
+            self.nearer_from.add(gt, &forecast, w, intr, &c);
         }
         let near_surface = |i: usize| {
             let (x, y) = ((i % w) as isize, (i / w) as isize);
@@ -518,24 +518,20 @@ impl PlannerView {
 }
 
 impl MissCause {
-    /// Classifies the `min_pixels` nearest corridor pixels of `pred` by where the true depth
-    /// `gt` places them, and counts the majority (ties: sky, ground, obstacle, outside).
+    /// Classifies the pixels of a forecast's obstacle (`planning::obstacle_points`, image
+    /// width `w`) by where the true depth `gt` places them, and counts the majority (ties:
+    /// sky, ground, obstacle, outside).
     fn add(
         &mut self,
         gt: &[f32],
-        pred: &[f32],
+        obstacle: &[(usize, f64)],
         w: usize,
-        h: usize,
         intr: [f64; 4],
         c: &defnet_msgs::planning::Corridor,
     ) {
-        use defnet_msgs::planning::{corridor_points, placement, Placement};
-        let Ok(mut points) = corridor_points(pred, w, h, intr, c) else {
-            return;
-        };
-        points.sort_by(|a, b| a.1.total_cmp(&b.1));
+        use defnet_msgs::planning::{placement, Placement};
         let mut n = [0usize; 4];
-        for &(i, _) in points.iter().take(c.min_pixels.max(1)) {
+        for &(i, _) in obstacle {
             let g = gt[i] as f64;
             let j = if g == f64::INFINITY {
                 0

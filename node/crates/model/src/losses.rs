@@ -113,15 +113,15 @@ pub fn min_reprojection(
         })
         .collect();
     let reproj = Tensor::cat(&reproj, 1);
-    let seen = valid.map(|v| {
-        Tensor::cat(v, 1)
-            .amax([1i64].as_slice(), true)
-            .to_kind(Kind::Float)
-    });
     if !automask {
         let (min, _) = reproj.min_dim(1, true);
-        return match seen {
-            Some(seen) => (min * &seen, seen),
+        return match valid {
+            Some(v) => {
+                let seen = Tensor::cat(v, 1)
+                    .amax([1i64].as_slice(), true)
+                    .to_kind(Kind::Float);
+                (min * &seen, seen)
+            }
             None => (min, Tensor::ones_like(&reproj.narrow(1, 0, 1))),
         };
     }
