@@ -598,13 +598,13 @@ mod fuzz {
             use_image(&f.depth);
             if let Ok(d) = f.depth.to_f32(m::Encoding::F32C1) {
                 let k = [f.depth.width as f64, f.depth.width as f64, 1.0, 1.0];
-                let _ = m::planning::nearest_obstacle(
+                let _ = m::planning::DepthView::new(
                     &d,
                     f.depth.width as usize,
                     f.depth.height as usize,
                     k,
-                    &m::planning::Corridor::default(),
-                );
+                )
+                .and_then(|v| v.nearest_obstacle(&m::planning::Corridor::default()));
             }
         }
     }

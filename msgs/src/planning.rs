@@ -59,40 +59,84 @@ impl Default for Corridor {
     }
 }
 
-/// Distance (along z, metres) to the nearest obstacle in `corridor`: the `min_pixels`-th
-/// nearest point inside it. `depth` is `width` x `height` row-major, intrinsics
-/// `[fx, fy, cx, cy]` of that size. `Ok(None)` when the corridor is clear; an error when the
-/// intrinsics, the buffer's size or the corridor are invalid.
-pub fn nearest_obstacle(
-    depth: &[f32],
+/// A depth map with its camera, checked once: `depth` is `width` x `height` row-major,
+/// metres along z (+inf or NaN: no return), intrinsics `[fx, fy, cx, cy]` of that size.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthView<'a> {
+    depth: &'a [f32],
     width: usize,
-    height: usize,
     intrinsics: [f64; 4],
-    corridor: &Corridor,
-) -> Result<Option<f64>, PlanningError> {
-    let points = obstacle_points(depth, width, height, intrinsics, corridor)?;
-    Ok(points.get(corridor.min_pixels.max(1) - 1).map(|&(_, z)| z))
 }
 
-/// The pixels that make [`nearest_obstacle`]'s obstacle: the `min_pixels` nearest points in
-/// `corridor` as (row-major index, depth in metres), nearest first (equal depths by index).
-/// Fewer than `min_pixels` when the corridor is clear.
-pub fn obstacle_points(
-    depth: &[f32],
-    width: usize,
-    height: usize,
-    intrinsics: [f64; 4],
-    corridor: &Corridor,
-) -> Result<Vec<(usize, f64)>, PlanningError> {
-    let mut points = corridor_points(depth, width, height, intrinsics, corridor)?;
-    let n = corridor.min_pixels.max(1);
-    let order = |a: &(usize, f64), b: &(usize, f64)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
-    if points.len() > n {
-        points.select_nth_unstable_by(n - 1, order);
-        points.truncate(n);
+impl<'a> DepthView<'a> {
+    /// An error when the intrinsics are invalid or the buffer is not `width * height` long.
+    pub fn new(
+        depth: &'a [f32],
+        width: usize,
+        height: usize,
+        intrinsics: [f64; 4],
+    ) -> Result<Self, PlanningError> {
+        check_intrinsics(intrinsics)?;
+        let expected = width.checked_mul(height);
+        if expected != Some(depth.len()) {
+            return Err(PlanningError::DepthSize {
+                len: depth.len(),
+                width,
+                height,
+                expected,
+            });
+        }
+        Ok(DepthView {
+            depth,
+            width,
+            intrinsics,
+        })
     }
-    points.sort_unstable_by(order);
-    Ok(points)
+
+    /// Distance (along z, metres) to the nearest obstacle in `corridor`: the
+    /// `min_pixels`-th nearest point inside it. `Ok(None)` when the corridor is clear; an
+    /// error when the corridor is invalid.
+    pub fn nearest_obstacle(&self, corridor: &Corridor) -> Result<Option<f64>, PlanningError> {
+        let points = self.obstacle_points(corridor)?;
+        Ok(points.get(corridor.min_pixels.max(1) - 1).map(|&(_, z)| z))
+    }
+
+    /// The pixels that make [`Self::nearest_obstacle`]'s obstacle: the `min_pixels` nearest
+    /// points in `corridor` as (row-major index, depth in metres), nearest first (equal
+    /// depths by index). Fewer than `min_pixels` when the corridor is clear.
+    pub fn obstacle_points(&self, corridor: &Corridor) -> Result<Vec<(usize, f64)>, PlanningError> {
+        let mut points = self.corridor_points(corridor)?;
+        let n = corridor.min_pixels.max(1);
+        let order = |a: &(usize, f64), b: &(usize, f64)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
+        if points.len() > n {
+            points.select_nth_unstable_by(n - 1, order);
+            points.truncate(n);
+        }
+        points.sort_unstable_by(order);
+        Ok(points)
+    }
+
+    /// Every pixel inside `corridor`: (row-major index, depth in metres).
+    pub fn corridor_points(&self, corridor: &Corridor) -> Result<Vec<(usize, f64)>, PlanningError> {
+        let c = corridor;
+        let sizes = [c.width_m, c.camera_height_m, c.min_height_m, c.max_height_m];
+        if !(sizes.iter().all(|v| v.is_finite() && *v >= 0.0)
+            && c.min_height_m <= c.max_height_m
+            && c.max_range_m > 0.0)
+        {
+            return Err(PlanningError::Corridor(*c));
+        }
+        Ok(self
+            .depth
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &z)| {
+                let z = z as f64;
+                let at = placement(i % self.width, i / self.width, z, self.intrinsics, c);
+                (at == Placement::Corridor).then_some((i, z))
+            })
+            .collect())
+    }
 }
 
 /// Where a depth pixel lies against `corridor`, from its back-projected point.
@@ -132,43 +176,6 @@ pub fn placement(
     }
 }
 
-/// Every pixel of `depth` inside `corridor`: (row-major index, depth in metres). Checks its
-/// input as [`nearest_obstacle`] does.
-pub fn corridor_points(
-    depth: &[f32],
-    width: usize,
-    height: usize,
-    intrinsics: [f64; 4],
-    corridor: &Corridor,
-) -> Result<Vec<(usize, f64)>, PlanningError> {
-    check_intrinsics(intrinsics)?;
-    let expected = width.checked_mul(height);
-    if expected != Some(depth.len()) {
-        return Err(PlanningError::DepthSize {
-            len: depth.len(),
-            width,
-            height,
-            expected,
-        });
-    }
-    let c = corridor;
-    let sizes = [c.width_m, c.camera_height_m, c.min_height_m, c.max_height_m];
-    if !(sizes.iter().all(|v| v.is_finite() && *v >= 0.0)
-        && c.min_height_m <= c.max_height_m
-        && c.max_range_m > 0.0)
-    {
-        return Err(PlanningError::Corridor(*c));
-    }
-    let mut points = Vec::new();
-    for (i, &z) in depth.iter().enumerate() {
-        let z = z as f64;
-        if placement(i % width, i / width, z, intrinsics, c) == Placement::Corridor {
-            points.push((i, z));
-        }
-    }
-    Ok(points)
-}
-
 /// Time to collision from successive nearest-obstacle distances.
 #[derive(Debug, Clone, Default)]
 pub struct TimeToCollision {
@@ -198,6 +205,16 @@ impl TimeToCollision {
 mod tests {
     use super::*;
 
+    fn nearest(
+        depth: &[f32],
+        w: usize,
+        h: usize,
+        k: [f64; 4],
+        c: &Corridor,
+    ) -> Result<Option<f64>, PlanningError> {
+        DepthView::new(depth, w, h, k)?.nearest_obstacle(c)
+    }
+
     #[test]
     fn wall_ahead_is_found_and_ground_is_not() {
         let (w, h) = (64usize, 32usize);
@@ -210,7 +227,7 @@ mod tests {
                 depth[v * w + u] = (32.0 * DEFAULT_CAMERA_HEIGHT_M / (v as f64 - 15.5)) as f32;
             }
         }
-        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Ok(None));
+        assert_eq!(nearest(&depth, w, h, k, &c), Ok(None));
         // A wall 12 m ahead filling the centre columns.
         for v in 0..h {
             for u in 28..36 {
@@ -219,7 +236,7 @@ mod tests {
                 }
             }
         }
-        assert_eq!(nearest_obstacle(&depth, w, h, k, &c), Ok(Some(12.0)));
+        assert_eq!(nearest(&depth, w, h, k, &c), Ok(Some(12.0)));
     }
 
     #[test]
@@ -228,14 +245,14 @@ mod tests {
         let depth = vec![f32::INFINITY; w * h];
         let c = Corridor::default();
         let good = [8.0, 8.0, 7.5, 3.5];
-        assert_eq!(nearest_obstacle(&depth, w, h, good, &c), Ok(None));
+        assert_eq!(nearest(&depth, w, h, good, &c), Ok(None));
         for i in 0..4 {
             for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
                 let mut k = good;
                 k[i] = bad;
                 assert!(
                     matches!(
-                        nearest_obstacle(&depth, w, h, k, &c),
+                        nearest(&depth, w, h, k, &c),
                         Err(PlanningError::Calibration(_))
                     ),
                     "{k:?}"
@@ -243,14 +260,14 @@ mod tests {
             }
         }
         for k in [[0.0, 8.0, 7.5, 3.5], [8.0, -1.0, 7.5, 3.5]] {
-            assert!(nearest_obstacle(&depth, w, h, k, &c).is_err(), "{k:?}");
+            assert!(nearest(&depth, w, h, k, &c).is_err(), "{k:?}");
         }
         assert!(matches!(
-            nearest_obstacle(&depth[1..], w, h, good, &c),
+            nearest(&depth[1..], w, h, good, &c),
             Err(PlanningError::DepthSize { .. })
         ));
         assert!(matches!(
-            nearest_obstacle(&depth, usize::MAX, 2, good, &c),
+            nearest(&depth, usize::MAX, 2, good, &c),
             Err(PlanningError::DepthSize { expected: None, .. })
         ));
         let nan_corridor = Corridor {
@@ -258,7 +275,7 @@ mod tests {
             ..c
         };
         assert!(matches!(
-            nearest_obstacle(&depth, w, h, good, &nan_corridor),
+            nearest(&depth, w, h, good, &nan_corridor),
             Err(PlanningError::Corridor(_))
         ));
     }

@@ -419,9 +419,10 @@ pub fn breakdown_markdown(b: &BTreeMap<(String, String), ErrorBreakdown>) -> Str
 /// How far from a true surface (pixels, Chebyshev) a sky pixel counts as the skyline's edge.
 pub const SKYLINE_PX: usize = 2;
 
-/// How often the nearest obstacle in the corridor ahead (`planning::nearest_obstacle` with
-/// the default 2 m corridor) of a forecast agrees with the same function on the true depth
-/// at the target time. A clear corridor counts as an obstacle at the corridor's range.
+/// How often the nearest obstacle in the corridor ahead
+/// (`planning::DepthView::nearest_obstacle` with the default 2 m corridor) of a forecast
+/// agrees with the same function on the true depth at the target time. A clear corridor
+/// counts as an obstacle at the corridor's range.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlannerView {
     /// Forecasts compared.
@@ -471,7 +472,9 @@ impl PlannerView {
         let dist = |points: &[(usize, f64)]| points.get(n - 1).map_or(c.max_range_m, |p| p.1);
         // Sizes and intrinsics come from the bag's own camera_info: an error here is a bag
         // that evaluation should not score.
-        let obstacle = |d: &[f32]| defnet_msgs::planning::obstacle_points(d, w, h, intr, &c);
+        let obstacle = |d: &[f32]| {
+            defnet_msgs::planning::DepthView::new(d, w, h, intr).and_then(|v| v.obstacle_points(&c))
+        };
         let (Ok(truth), Ok(forecast)) = (obstacle(gt), obstacle(pred)) else {
             return;
         };
@@ -518,9 +521,9 @@ impl PlannerView {
 }
 
 impl MissCause {
-    /// Classifies the pixels of a forecast's obstacle (`planning::obstacle_points`, image
-    /// width `w`) by where the true depth `gt` places them, and counts the majority (ties:
-    /// sky, ground, obstacle, outside).
+    /// Classifies the pixels of a forecast's obstacle (`planning::DepthView::obstacle_points`,
+    /// image width `w`) by where the true depth `gt` places them, and counts the majority
+    /// (ties: sky, ground, obstacle, outside).
     fn add(
         &mut self,
         gt: &[f32],

@@ -9,7 +9,7 @@ use defnet_model::preprocess::rescale_intrinsics;
 use defnet_msgs::defnet_msgs::DepthForecast;
 use defnet_msgs::image::Encoding;
 use defnet_msgs::ipc::DepthSubscriber;
-use defnet_msgs::planning::{nearest_obstacle, Corridor, PlanningError, TimeToCollision};
+use defnet_msgs::planning::{Corridor, DepthView, PlanningError, TimeToCollision};
 use defnet_msgs::sensor_msgs::CameraInfo;
 use futures::StreamExt;
 use std::time::{Duration, Instant};
@@ -120,13 +120,15 @@ fn probe_ipc(
         let mut lines = Vec::new();
         // Every waiting sample is read in place, without copying the depth map.
         sub.drain(|h, depth| {
-            let (near, invalid) = split(nearest_obstacle(
-                depth,
-                h.width as usize,
-                h.height as usize,
-                [h.fx, h.fy, h.cx, h.cy],
-                corridor,
-            ));
+            let (near, invalid) = split(
+                DepthView::new(
+                    depth,
+                    h.width as usize,
+                    h.height as usize,
+                    [h.fx, h.fy, h.cx, h.cy],
+                )
+                .and_then(|v| v.nearest_obstacle(corridor)),
+            );
             lines.push(ProbeLine {
                 k: h.k as usize,
                 sequence: h.sequence,
@@ -202,13 +204,10 @@ async fn probe_dds(
                     (ci.width, ci.height),
                     (f.depth.width, f.depth.height),
                 );
-                let (near, invalid) = split(nearest_obstacle(
-                    &depth,
-                    f.depth.width as usize,
-                    f.depth.height as usize,
-                    kk,
-                    corridor,
-                ));
+                let (near, invalid) = split(
+                    DepthView::new(&depth, f.depth.width as usize, f.depth.height as usize, kk)
+                        .and_then(|v| v.nearest_obstacle(corridor)),
+                );
                 let target = f.header.stamp.as_nanos();
                 let line = ProbeLine {
                     k: f.horizon_frames as usize,
