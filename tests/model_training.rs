@@ -545,3 +545,49 @@ fn a_wide_baseline_and_the_out_of_view_mask_change_the_photometric_term() {
     );
     assert!(!ok && err.contains("wide_baseline"), "{err}");
 }
+
+#[test]
+fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
+    let first = |out: &Path| -> (f64, f64) {
+        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
+        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+        (
+            line["loss"].as_f64().unwrap(),
+            line["photometric"].as_f64().unwrap(),
+        )
+    };
+    // The same seed draws the same first batch; from scratch the sky starts near, above
+    // the far end, so the prior has something to push.
+    let args = [
+        "--steps",
+        "1",
+        "--seed",
+        "3",
+        "--pose-source",
+        "odometry",
+        "--wide-baseline",
+        "3",
+    ];
+    let base = dir.path().join("base");
+    let (ok, err) = train_oracle(&full, &base, &args);
+    assert!(ok, "{err}");
+    let sky = dir.path().join("sky");
+    let (ok, err) = train_oracle(&full, &sky, &[&args[..], &["--sky-prior", "0.1"]].concat());
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&sky)["options"]["sky_prior"], 0.1);
+    assert_eq!(oracle_json(&base)["options"]["sky_prior"], 0.0);
+    let ((lb, pb), (ls, ps)) = (first(&base), first(&sky));
+    assert!(
+        (pb - ps).abs() <= 1e-9 * pb,
+        "photometric {pb} against {ps}"
+    );
+    assert!(ls > lb + 1e-3, "loss without {lb}, with the sky prior {ls}");
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("learned"),
+        &["--steps", "1", "--sky-prior", "0.1"],
+    );
+    assert!(!ok && err.contains("sky_prior"), "{err}");
+}

@@ -608,6 +608,14 @@ struct TrainArgs {
     /// (instead of scoring them against the border-padded edge).
     #[arg(long)]
     mask_out_of_view: bool,
+    /// Odometry poses: weight of the prior that pushes beyond `far_depth` the pixels above
+    /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    sky_prior: f64,
+    /// Parallax under which the sky prior takes a pixel for sky (pixels between neighbouring
+    /// frames, from the input flow): above the flow's error.
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_MAX_PARALLAX_PX)]
+    sky_parallax_px: f64,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -641,6 +649,8 @@ fn train(args: TrainArgs) -> Result<()> {
         o.decoder_image_skip = args.decoder_image_skip;
         o.wide_baseline = args.wide_baseline;
         o.mask_out_of_view = args.mask_out_of_view;
+        o.sky_prior = args.sky_prior;
+        o.sky_max_parallax_px = args.sky_parallax_px;
         if o.stage != Stage::Oracle {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

@@ -192,6 +192,31 @@ pub fn rigid_flow(target_depth: &Tensor, t_other_target: &Tensor, k: &Tensor) ->
     (uv - grid.unsqueeze(0)).view([b, 2, h, w])
 }
 
+/// How far an observed flow (B x 2 x H x W, pixels, on the target's grid into the other
+/// frame) departs from the flow of points at infinity under `T_other_target` (the rotation's
+/// alone): the parallax a static point shows, B x 1 x H x W pixels. 0 for the sky.
+pub fn parallax(flow: &Tensor, t_other_target: &Tensor, k: &Tensor) -> Tensor {
+    let far = flow.narrow(1, 0, 1).ones_like() * 1e6;
+    (flow - rigid_flow(&far, t_other_target, k))
+        .square()
+        .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+        .sqrt()
+}
+
+/// 1 for the pixel rows that lie more than `margin_px` above the horizon of a level camera
+/// (row `cy`: where the ground plane's points at infinity project), else 0. K is B x 3 x 3
+/// (pixels); returns B x 1 x H x W. On a flat road nothing lower than the camera is seen
+/// above its horizon; the margin absorbs pitch jitter.
+pub fn above_horizon(k: &Tensor, h: i64, w: i64, margin_px: f64) -> Tensor {
+    let b = k.size()[0];
+    let cy = k.select(1, 1).select(1, 2).view([b, 1, 1, 1]);
+    let rows = Tensor::arange(h, (k.kind(), k.device())).view([1, 1, h, 1]);
+    rows.lt_tensor(&(cy - margin_px))
+        .to_kind(k.kind())
+        .expand([b, 1, h, w], false)
+        .contiguous()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -327,5 +352,24 @@ mod tests {
         let (a, b) = (rigid_flow(&far, &rot, &kk), rigid_flow(&far, &moved, &kk));
         assert!(max_abs(&(a - &b)) < 1e-3);
         assert!(max_abs(&b) > 0.3);
+        // The plane's flow under the moving pose shows parallax; infinity's own shows none.
+        assert!(max_abs(&parallax(&b, &moved, &kk)) < 1e-3);
+        let near = rigid_flow(&depth, &moved, &kk);
+        assert!(parallax(&near, &moved, &kk).min().double_value(&[]) > 0.1);
+    }
+
+    #[test]
+    fn above_horizon_marks_the_rows_over_cy_less_the_margin() {
+        let kk = Tensor::cat(&[k(20.0, 4.5, 2.5), k(20.0, 4.5, 4.0)], 0);
+        let m = above_horizon(&kk, 6, 10, 1.0);
+        assert_eq!(m.size(), vec![2, 1, 6, 10]);
+        let rows = |i: i64| -> Vec<f64> {
+            (0..6)
+                .map(|r| m.get(i).get(0).get(r).mean(Kind::Float).double_value(&[]))
+                .collect()
+        };
+        // cy 2.5, margin 1: rows 0 and 1 (< 1.5); cy 4: rows 0 to 2 (< 3).
+        assert_eq!(rows(0), vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(rows(1), vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
     }
 }

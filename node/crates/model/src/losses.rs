@@ -234,6 +234,14 @@ pub fn logit_prior(logit: &Tensor, prior_logit: f64, kept: Option<&Tensor>) -> T
     (mean - prior_logit).square()
 }
 
+/// Pushes the disparity logit of the `label`led pixels (B x 1 x H x W, 1 or 0) at or below
+/// `far_logit` (a logit at the far end): the mean of `max(0, logit - far_logit)` over them,
+/// 0 where none is labelled. Pixels already far enough feel nothing.
+pub fn far_prior(logit: &Tensor, label: &Tensor, far_logit: f64) -> Tensor {
+    let label = label.detach();
+    ((logit - far_logit).relu() * &label).sum(Kind::Float) / (label.sum(Kind::Float) + 1.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -366,5 +374,21 @@ mod tests {
             (plain - 3.25f64.powi(2)).abs() < 1e-4,
             "plain prior {plain}"
         );
+    }
+
+    #[test]
+    fn far_prior_pulls_only_labelled_pixels_nearer_than_the_far_end() {
+        let logit = Tensor::from_slice(&[2.0f32, -3.0, 2.0, 0.5])
+            .view([1, 1, 2, 2])
+            .set_requires_grad(true);
+        let label = Tensor::from_slice(&[1.0f32, 1.0, 0.0, 1.0]).view([1, 1, 2, 2]);
+        let l = far_prior(&logit, &label, -1.0);
+        // (3 + 0 + 1.5) over 3 labelled pixels, plus 1 in the denominator.
+        assert!((l.double_value(&[]) - 4.5 / 4.0).abs() < 1e-6);
+        l.backward();
+        let g: Vec<f32> = logit.grad().view([-1]).try_into().unwrap();
+        assert_eq!(g, vec![0.25, 0.0, 0.0, 0.25]);
+        let none = far_prior(&logit, &label.zeros_like(), -1.0);
+        assert_eq!(none.double_value(&[]), 0.0);
     }
 }

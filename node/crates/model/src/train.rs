@@ -4,9 +4,10 @@
 
 use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
-use super::geometry::rigid_flow;
+use super::geometry::{above_horizon, parallax, rigid_flow};
 use super::losses::{
-    logit_prior, pose_consistency, pyramid_photometric_loss, smoothness, LossWeights, Views,
+    far_prior, logit_prior, pose_consistency, pyramid_photometric_loss, smoothness, LossWeights,
+    Views,
 };
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
 use super::pose::{PoseNet, PoseNetOptions};
@@ -185,6 +186,22 @@ pub struct TrainOptions {
     /// border-padded edge. Off: files from before it.
     #[serde(default)]
     pub mask_out_of_view: bool,
+    /// Odometry poses: weight of a prior that pushes to the far end (beyond `far_depth`) the
+    /// pixels that look like sky to the view synthesis: above the horizon of a level camera
+    /// (by [`SKY_MARGIN_PX`]), in a sample whose camera moved at least [`SKY_MIN_TRAVEL_M`]
+    /// over the widest baseline, dropped by the photometric automask at every baseline
+    /// (the unwarped source explains them best) and with an input flow within
+    /// [`TrainOptions::sky_max_parallax_px`] of the flow of infinity (a textureless facade matches itself
+    /// unwarped too, but its flow shows parallax). A vehicle at the ego's speed
+    /// also shows no parallax, but one lower than the camera stays below its horizon.
+    /// 0: off (files from before it).
+    #[serde(default)]
+    pub sky_prior: f64,
+    /// Parallax (pixels, between the target and its next frame, from the input flow) under
+    /// which [`TrainOptions::sky_prior`] takes a pixel for sky. It must lie above the input
+    /// flow's error: the rendered flow is exact, an estimated one is not.
+    #[serde(default = "default_sky_max_parallax_px")]
+    pub sky_max_parallax_px: f64,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -197,6 +214,21 @@ fn topic_flow() -> FlowSource {
 pub fn dis_of(source: FlowSource) -> Option<defnet_flow::DisOptions> {
     (source == FlowSource::Builtin).then_some(defnet_flow::DisOptions::NODE)
 }
+
+/// Rows above the horizon that [`TrainOptions::sky_prior`] leaves out, pixels at model
+/// resolution: the synthetic camera's pitch jitter moves the horizon by under one.
+pub const SKY_MARGIN_PX: f64 = 2.0;
+
+/// Default of [`TrainOptions::sky_max_parallax_px`], pixels.
+pub const DEFAULT_SKY_MAX_PARALLAX_PX: f64 = 0.05;
+
+fn default_sky_max_parallax_px() -> f64 {
+    DEFAULT_SKY_MAX_PARALLAX_PX
+}
+
+/// Travel over the widest baseline below which [`TrainOptions::sky_prior`] skips a sample,
+/// metres: a camera standing still sees everything match itself unwarped.
+pub const SKY_MIN_TRAVEL_M: f64 = 1.0;
 
 /// Default of [`TrainOptions::flow_consistency`].
 pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
@@ -265,6 +297,8 @@ impl TrainOptions {
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
+            sky_prior: 0.0,
+            sky_max_parallax_px: DEFAULT_SKY_MAX_PARALLAX_PX,
             resume: false,
         }
     }
@@ -423,6 +457,9 @@ fn view_synthesis_loss(
         )
     };
     let (mut photo, mask) = photometric(&sources, &poses);
+    // Pixels no baseline shows parallax for, and the poses of the widest one.
+    let mut unexplained = 1.0 - mask.detach();
+    let mut widest = poses[1].shallow_clone();
     if opt.wide_baseline > 0 && pose.is_none() {
         let n = opt.wide_baseline;
         let wide: Vec<(usize, usize, [usize; 2])> = batch
@@ -433,8 +470,11 @@ fn view_synthesis_loss(
             })
             .collect();
         let sources = source_images(seqs, &wide, device);
-        let (wide_photo, _) = photometric(&sources, &odometry_poses(seqs, &wide, device));
+        let wide_poses = odometry_poses(seqs, &wide, device);
+        let (wide_photo, wide_mask) = photometric(&sources, &wide_poses);
         photo += wide_photo;
+        unexplained *= 1.0 - wide_mask.detach();
+        widest = wide_poses[1].shallow_clone();
     }
     let smooth = smoothness(&logit.sigmoid(), &target);
     // Keeps the sigmoid out of saturation early on (without it the disparity sigmoid saturated
@@ -448,27 +488,46 @@ fn view_synthesis_loss(
     if let Some(pc) = pc {
         loss += pc * opt.weights.pose_consistency;
     }
+    // The flow of frame target+1 lives on the target's grid and points into target+1, the
+    // second source.
+    let next_flow = batch.iter().all(|(_, t, src)| src[1] == t + 1).then(|| {
+        stack(
+            &batch
+                .iter()
+                .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
+                .collect::<Vec<_>>(),
+            device,
+        )
+    });
+    if let (true, None, Some(clean)) = (opt.sky_prior > 0.0, pose, &next_flow) {
+        let (h, w) = (logit.size()[2], logit.size()[3]);
+        let travel = widest
+            .narrow(1, 0, 3)
+            .select(2, 3)
+            .norm_scalaropt_dim(2, [1], false)
+            .ge(SKY_MIN_TRAVEL_M)
+            .to_kind(Kind::Float)
+            .view([-1, 1, 1, 1]);
+        // A textureless facade also matches itself unwarped; its flow still shows parallax.
+        let still = parallax(clean, &poses[1], &k)
+            .lt(opt.sky_max_parallax_px)
+            .to_kind(Kind::Float);
+        let label = above_horizon(&k, h, w, SKY_MARGIN_PX) * unexplained * still * travel;
+        let far = depth_to_logit(
+            0.5 * (cfg.far_depth + cfg.max_depth),
+            cfg.min_depth,
+            cfg.max_depth,
+        );
+        loss += far_prior(logit, &label, far) * opt.sky_prior;
+    }
     let mut flow_err = 0.0;
     if opt.flow_consistency > 0.0 {
-        // The flow of frame target+1 lives on the target's grid and points into target+1,
-        // the second source.
-        if batch.iter().all(|(_, t, src)| src[1] == t + 1) {
-            let clean = stack(
-                &batch
-                    .iter()
-                    .map(|(s, _, src)| &seqs[*s].frames[src[1]].flow)
-                    .collect::<Vec<_>>(),
-                device,
-            );
-            let observed = noisy_flow(&clean, opt.flow_noise);
+        if let Some(clean) = &next_flow {
+            let observed = noisy_flow(clean, opt.flow_noise);
             let rigid = rigid_flow(&depth, &poses[1], &k);
             // On the flow as given (the noise is augmentation, not evidence of parallax).
-            let parallax = (opt.flow_parallax_px > 0.0).then(|| {
-                let infinity = rigid_flow(&(depth.ones_like() * 1e6), &poses[1], &k).detach();
-                (&clean - infinity)
-                    .square()
-                    .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
-                    .sqrt()
+            let shows_parallax = (opt.flow_parallax_px > 0.0).then(|| {
+                parallax(clean, &poses[1].detach(), &k)
                     .gt(opt.flow_parallax_px)
                     .to_kind(Kind::Float)
             });
@@ -482,7 +541,7 @@ fn view_synthesis_loss(
             // Only where the photometric automask keeps the pixel: a car driving at the ego's
             // speed shows the flow of infinity, and the unwarped source explains it best.
             let robust = if opt.flow_automask {
-                let m = match &parallax {
+                let m = match &shows_parallax {
                     Some(p) => mask.detach().maximum(p),
                     None => mask.detach(),
                 };
@@ -711,6 +770,10 @@ pub fn train(
     anyhow::ensure!(
         opt.wide_baseline == 0 || opt.pose_source == PoseSource::Odometry,
         "wide_baseline needs odometry poses: the pose net is trained on neighbouring frames"
+    );
+    anyhow::ensure!(
+        opt.sky_prior == 0.0 || opt.pose_source == PoseSource::Odometry,
+        "sky_prior needs odometry poses: its travel threshold is in metres"
     );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
