@@ -191,9 +191,9 @@ pub struct TrainOptions {
     /// (by [`SKY_MARGIN_PX`]), in a sample whose camera moved at least [`SKY_MIN_TRAVEL_M`]
     /// over the widest baseline, dropped by the photometric automask at every baseline
     /// (the unwarped source explains them best) and with an input flow within
-    /// [`TrainOptions::sky_max_parallax_px`] of the flow of infinity (a textureless facade matches itself
-    /// unwarped too, but its flow shows parallax). A vehicle at the ego's speed
-    /// also shows no parallax, but one lower than the camera stays below its horizon.
+    /// [`TrainOptions::sky_max_parallax_px`] of the flow of infinity (a textureless facade
+    /// matches itself unwarped too, but its flow shows parallax). A vehicle at the ego's
+    /// speed also shows no parallax, but one lower than the camera stays below its horizon.
     /// 0: off (files from before it).
     #[serde(default)]
     pub sky_prior: f64,
@@ -457,8 +457,9 @@ fn view_synthesis_loss(
         )
     };
     let (mut photo, mask) = photometric(&sources, &poses);
-    // Pixels no baseline shows parallax for, and the poses of the widest one.
-    let mut unexplained = 1.0 - mask.detach();
+    // For the sky prior: pixels no baseline shows parallax for, and the poses of the widest.
+    let sky = opt.sky_prior > 0.0 && pose.is_none();
+    let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
     if opt.wide_baseline > 0 && pose.is_none() {
         let n = opt.wide_baseline;
@@ -473,7 +474,9 @@ fn view_synthesis_loss(
         let wide_poses = odometry_poses(seqs, &wide, device);
         let (wide_photo, wide_mask) = photometric(&sources, &wide_poses);
         photo += wide_photo;
-        unexplained *= 1.0 - wide_mask.detach();
+        if let Some(u) = &mut unexplained {
+            *u *= 1.0 - wide_mask.detach();
+        }
         widest = wide_poses[1].shallow_clone();
     }
     let smooth = smoothness(&logit.sigmoid(), &target);
@@ -490,7 +493,8 @@ fn view_synthesis_loss(
     }
     // The flow of frame target+1 lives on the target's grid and points into target+1, the
     // second source.
-    let next_flow = batch.iter().all(|(_, t, src)| src[1] == t + 1).then(|| {
+    let wants_flow = sky || opt.flow_consistency > 0.0;
+    let next_flow = (wants_flow && batch.iter().all(|(_, t, src)| src[1] == t + 1)).then(|| {
         stack(
             &batch
                 .iter()
@@ -499,7 +503,7 @@ fn view_synthesis_loss(
             device,
         )
     });
-    if let (true, None, Some(clean)) = (opt.sky_prior > 0.0, pose, &next_flow) {
+    if let (Some(unexplained), Some(clean)) = (&unexplained, &next_flow) {
         let (h, w) = (logit.size()[2], logit.size()[3]);
         let travel = widest
             .narrow(1, 0, 3)
