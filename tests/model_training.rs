@@ -47,10 +47,11 @@ fn without(src: &Path, dst: &Path, drop: &[&str]) {
 fn forecaster_starts_exactly_as_copy_last() {
     // With the decoder's image skip the forecast must read frame t's image, as the Oracle
     // on frame t does.
-    for image_skip in [false, true] {
+    for (image_skip, sky_head) in [(false, false), (true, false), (false, true)] {
         tch::manual_seed(3);
         let cfg = ModelConfig {
             decoder_image_skip: image_skip,
+            sky_head,
             ..ModelConfig::tiny(5)
         };
         let ovs = nn::VarStore::new(tch::Device::Cpu);
@@ -70,12 +71,18 @@ fn forecaster_starts_exactly_as_copy_last() {
             .collect();
         let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
         let out = net.forward(&rgb, &fl, &normalise(&frames[3]), 64, 128);
-        let copy_last = oracle.forward(&frames[3]);
-        let diff = (out.logit - copy_last).abs().max().double_value(&[]);
+        let (copy_last, copy_sky) = oracle.forward_parts(&frames[3]);
+        let diff = (&out.logit - copy_last).abs().max().double_value(&[]);
         assert!(
             diff < 1e-5,
             "forecast (image skip {image_skip}) differs from Copy-Last by {diff}"
         );
+        // The sky head too: the forecast's sky starts as frame t's.
+        assert_eq!(out.sky.is_some(), sky_head);
+        if let (Some(a), Some(b)) = (&out.sky, &copy_sky) {
+            let diff = (a - b).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "forecast sky differs from frame t's by {diff}");
+        }
     }
 }
 
@@ -590,4 +597,121 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
         &["--steps", "1", "--sky-prior", "0.1"],
     );
     assert!(!ok && err.contains("sky_prior"), "{err}");
+}
+
+#[test]
+fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
+    let log_of = |out: &Path, name: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(out.join(format!("{name}.log.jsonl")))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let args = [
+        "--steps",
+        "2",
+        "--seed",
+        "3",
+        "--pose-source",
+        "odometry",
+        "--wide-baseline",
+        "3",
+    ];
+    let base = dir.path().join("base");
+    let (ok, err) = train_oracle(&full, &base, &args);
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&base)["config"]["sky_head"], false);
+    // The head is added after every other variable, so the same seed gives the same depth
+    // net and the same first photometric term; the head's loss is there on top.
+    let sky = dir.path().join("sky");
+    let (ok, err) = train_oracle(&full, &sky, &[&args[..], &["--sky-head", "1"]].concat());
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&sky)["config"]["sky_head"], true);
+    let (b, s) = (&log_of(&base, "oracle")[0], &log_of(&sky, "oracle")[0]);
+    let pb = b["photometric"].as_f64().unwrap();
+    assert!((pb - s["photometric"].as_f64().unwrap()).abs() <= 1e-9 * pb);
+    let bce = s["sky_head"].as_f64().unwrap();
+    assert!(bce > 0.1 && b["sky_head"].as_f64().unwrap() == 0.0, "{bce}");
+    // Only the head trains: every other variable keeps its initial weights.
+    let init = sky.join("oracle.safetensors");
+    let head_only = dir.path().join("head_only");
+    let (ok, err) = train_oracle(
+        &full,
+        &head_only,
+        &[
+            &args[..],
+            &[
+                "--sky-head",
+                "1",
+                "--sky-head-only",
+                "--lr",
+                "1e-2",
+                "--init",
+            ],
+            &[init.to_str().unwrap()],
+        ]
+        .concat(),
+    );
+    assert!(ok, "{err}");
+    let before: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&init)
+        .unwrap()
+        .into_iter()
+        .collect();
+    let after = Tensor::read_safetensors(head_only.join("oracle.safetensors")).unwrap();
+    assert_eq!(after.len(), before.len());
+    let (mut moved, mut kept) = (0, 0);
+    for (name, t) in &after {
+        let same = t.equal(&before[name]);
+        if name
+            .split('.')
+            .any(|p| p == defnet_model::nets::SKY_HEAD_PATH)
+        {
+            moved += usize::from(!same);
+        } else {
+            assert!(same, "{name} changed although only the sky head trains");
+            kept += 1;
+        }
+    }
+    assert!(
+        moved > 0 && kept > 10,
+        "{moved} head tensors moved, {kept} kept"
+    );
+    // The forecasters inherit the head and train it on frame t+k's labels.
+    let o = defnet()
+        .args([
+            "train",
+            "--stage",
+            "forecast",
+            "--horizons",
+            "5",
+            "--batch",
+            "2",
+        ])
+        .args([
+            "--steps",
+            "1",
+            "--pose-source",
+            "odometry",
+            "--sky-head",
+            "1",
+        ])
+        .arg("--data")
+        .arg(&full)
+        .arg("--out")
+        .arg(&head_only)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = &log_of(&head_only, "defnet_k5")[0];
+    assert!(f["sky_head"].as_f64().unwrap() > 0.0, "{f}");
+    // Learned poses: refused, naming the option.
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("learned"),
+        &["--steps", "1", "--sky-head", "1"],
+    );
+    assert!(!ok && err.contains("sky_head"), "{err}");
 }

@@ -548,9 +548,10 @@ struct TrainArgs {
     /// Oracle stage with learned poses: leave out the PCAB (the paper's ablation).
     #[arg(long)]
     no_pcab: bool,
-    /// Oracle stage: start from these weights instead of random ones (every variable whose
-    /// name and shape match), e.g. the shipped `models/oracle.safetensors`, to fine-tune on
-    /// drives of your own.
+    /// Start from these weights instead of random ones (every variable whose name and shape
+    /// match). Oracle stage: a file, e.g. the shipped `models/oracle.safetensors`, to
+    /// fine-tune on drives of your own. Forecast stage: a folder holding a forecaster per
+    /// horizon (e.g. `models`), loaded over the warm start from the Oracle.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Oracle stage with learned poses: the pose net on the image pair only, as in the paper
@@ -616,6 +617,15 @@ struct TrainArgs {
     /// frames, from the input flow): above the flow's error.
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_MAX_PARALLAX_PX)]
     sky_parallax_px: f64,
+    /// Odometry poses: weight of the sky head's loss (a per-pixel "no surface within range"
+    /// output beside the depth, published as +inf; labels from the view synthesis, see the
+    /// README). Oracle stage: adds the head; forecast stage: needs an Oracle that has one.
+    /// 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    sky_head: f64,
+    /// Only the sky head trains; the rest keeps its initial weights (`--init`).
+    #[arg(long)]
+    sky_head_only: bool,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -651,10 +661,20 @@ fn train(args: TrainArgs) -> Result<()> {
         o.mask_out_of_view = args.mask_out_of_view;
         o.sky_prior = args.sky_prior;
         o.sky_max_parallax_px = args.sky_parallax_px;
-        if o.stage != Stage::Oracle {
+        o.sky_head = args.sky_head;
+        o.sky_head_only = args.sky_head_only;
+        if let Stage::Forecast { k, .. } = &o.stage {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;
             o.feature_loss = args.feature_loss;
+            o.init = args.init.as_ref().map(|dir| {
+                dir.join(format!(
+                    "{}{}.{}",
+                    defnet_model::weights::forecaster_name(*k),
+                    args.suffix,
+                    defnet_model::weights::WEIGHTS_EXT
+                ))
+            });
         } else {
             o.init = args.init.clone();
             o.pose_flow = !args.no_pose_flow;

@@ -58,6 +58,18 @@ pub struct ModelConfig {
     /// finest level is at half resolution. Files from before it existed had none.
     #[serde(default)]
     pub decoder_image_skip: bool,
+    /// A sky head beside the depth decoder: a per-pixel logit that the pixel has no surface
+    /// within range (sky), read from the decoder's last features (detached: depth training
+    /// never sees it) and the image. Where it is positive the published depth is +inf.
+    /// Trained by `train`'s `sky_head` on labels from the view synthesis. Files from before
+    /// it existed had none.
+    #[serde(default)]
+    pub sky_head: bool,
+    /// Sky logit above which [`ModelConfig::sky_head`] publishes a pixel as +inf (0: even
+    /// odds under the head's balanced loss). Raising it trades sky published as a surface
+    /// for fewer surfaces published as sky; chosen on the val split.
+    #[serde(default)]
+    pub sky_threshold: f64,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -87,6 +99,8 @@ impl ModelConfig {
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
             decoder_image_skip: false,
+            sky_head: false,
+            sky_threshold: 0.0,
         }
     }
 
@@ -112,6 +126,8 @@ impl ModelConfig {
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
             decoder_image_skip: false,
+            sky_head: false,
+            sky_threshold: 0.0,
         }
     }
 

@@ -441,6 +441,13 @@ pub struct PlannerView {
     /// Pixels of real surfaces nearer than 80 m, and those published as +inf.
     pub surface_pixels: usize,
     pub surface_as_sky: usize,
+    /// Of `surface_as_sky`, those whose true depth is under [`NEAR_SURFACE_M`]: free space
+    /// where a planner could reach a real surface.
+    #[serde(default)]
+    pub surface_as_sky_near: usize,
+    /// Of `surface_as_sky`, those within [`SKYLINE_PX`] pixels of true sky.
+    #[serde(default)]
+    pub surface_as_sky_at_skyline: usize,
     /// Misses: the forecast's obstacle more than 15 % nearer / farther than the true one.
     #[serde(default)]
     pub nearer: usize,
@@ -487,7 +494,8 @@ impl PlannerView {
             self.nearer += 1;
             self.nearer_from.add(gt, &forecast, w, intr, &c);
         }
-        let near_surface = |i: usize| {
+        // Whether a pixel lies within SKYLINE_PX of a true pixel of the given kind.
+        let near = |i: usize, sky: bool| {
             let (x, y) = ((i % w) as isize, (i / w) as isize);
             let r = SKYLINE_PX as isize;
             (-r..=r).any(|dy| {
@@ -497,7 +505,8 @@ impl PlannerView {
                         && v >= 0
                         && (u as usize) < w
                         && (v as usize) < h
-                        && gt[v as usize * w + u as usize].is_finite()
+                        && (gt[v as usize * w + u as usize] == f32::INFINITY) == sky
+                        && !gt[v as usize * w + u as usize].is_nan()
                 })
             })
         };
@@ -506,10 +515,13 @@ impl PlannerView {
                 self.sky_pixels += 1;
                 let surface = d < MAX_EVAL_DEPTH;
                 self.sky_as_surface += usize::from(surface);
-                self.sky_as_surface_at_skyline += usize::from(surface && near_surface(i));
+                self.sky_as_surface_at_skyline += usize::from(surface && near(i, false));
             } else if g.is_finite() && g < MAX_EVAL_DEPTH {
                 self.surface_pixels += 1;
                 self.surface_as_sky += usize::from(d == f32::INFINITY);
+                let inf = d == f32::INFINITY;
+                self.surface_as_sky_near += usize::from(inf && (g as f64) < NEAR_SURFACE_M);
+                self.surface_as_sky_at_skyline += usize::from(inf && near(i, true));
             }
         }
     }
@@ -557,24 +569,30 @@ impl MissCause {
     }
 }
 
+/// True depth under which a surface published as +inf counts as near in
+/// [`PlannerView::surface_as_sky_near`], metres: half the published range.
+pub const NEAR_SURFACE_M: f64 = 40.0;
+
 /// Markdown of the planner's view.
 pub fn planner_markdown(planner: &BTreeMap<(String, String), PlannerView>) -> String {
     let mut s = String::from(
         "\n**Planner's view** (nearest obstacle in the 2 m corridor, metric scale, against the \
          same on the true depth at the target time; sky: true +inf pixels published nearer \
          than 80 m, of them within 2 px of a true surface, and surfaces nearer than 80 m published \
-         as +inf; misses: the forecast's obstacle > 15 % nearer / farther than the true one, \
-         and what the true depth has where the forecast puts a too-near obstacle)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky | nearer / farther | nearer from sky / road / obstacle / beside |\n|---|---|---|---|---|---|---|---|---|---|\n",
+         as +inf, of them nearer than 40 m and within 2 px of true sky; misses: the forecast's obstacle > 15 % nearer / farther than the true one, \
+         and what the true depth has where the forecast puts a too-near obstacle)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky | of it < 40 m | of it at the skyline | nearer / farther | nearer from sky / road / obstacle / beside |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((k, method), p) in planner {
         s += &format!(
-            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.2} | {:.4} | {} / {} | {} / {} / {} / {} |\n",
+            "| {k} | {method} | {} | {:.3} | {} | {:.3} | {:.2} | {:.4} | {:.2} | {:.2} | {} / {} | {} / {} / {} / {} |\n",
             p.forecasts,
             p.within_fraction(),
             p.phantoms,
             p.sky_as_surface as f64 / p.sky_pixels.max(1) as f64,
             p.sky_as_surface_at_skyline as f64 / p.sky_as_surface.max(1) as f64,
             p.surface_as_sky as f64 / p.surface_pixels.max(1) as f64,
+            p.surface_as_sky_near as f64 / p.surface_as_sky.max(1) as f64,
+            p.surface_as_sky_at_skyline as f64 / p.surface_as_sky.max(1) as f64,
             p.nearer,
             p.farther,
             p.nearer_from.sky,
@@ -699,7 +717,11 @@ pub fn evaluate(
                 .iter()
                 .zip(&normalised)
                 .map(|(f, i)| {
-                    logit_to_depth(&oracle.decoder.forward(f, i), cfg.min_depth, cfg.max_depth)
+                    logit_to_depth(
+                        &oracle.decoder.forward_published(f, i),
+                        cfg.min_depth,
+                        cfg.max_depth,
+                    )
                 })
                 .collect();
             // The Oracle on every frame with ground truth: the depth of the current frame,
@@ -799,7 +821,8 @@ pub fn evaluate(
                             .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
                             .collect();
                         let out = net.net.forward(&rgb, &fl, &normalised[t], h, w);
-                        let depth = logit_to_depth(&out.logit, cfg.min_depth, cfg.max_depth);
+                        let depth =
+                            logit_to_depth(&out.published_logit(), cfg.min_depth, cfg.max_depth);
                         let label = if net.name == crate::weights::forecaster_name(k) {
                             "defnet".to_string()
                         } else {
@@ -1059,6 +1082,26 @@ mod tests {
         assert_eq!((p.sky_pixels, p.sky_as_surface), (7, 7));
         assert_eq!(p.sky_as_surface_at_skyline, SKYLINE_PX);
         assert_eq!((p.surface_pixels, p.surface_as_sky), (1, 0));
+        // The other way: the surface column published +inf, next to the sky; a second
+        // surface 30 m away, 3 columns from the sky, published +inf too.
+        let gt = [
+            20.0,
+            f32::INFINITY,
+            f32::INFINITY,
+            30.0,
+            30.0,
+            30.0,
+            30.0,
+            30.0,
+        ];
+        let mut pred = [10.0f32; 8];
+        pred[0] = f32::INFINITY;
+        pred[5] = f32::INFINITY;
+        let mut p = PlannerView::default();
+        p.add(&gt, &pred, (8, 1), [4.0, 4.0, 4.0, 0.5]);
+        assert_eq!((p.surface_pixels, p.surface_as_sky), (6, 2));
+        assert_eq!(p.surface_as_sky_at_skyline, 1);
+        assert_eq!(p.surface_as_sky_near, 2);
     }
 
     #[test]

@@ -202,7 +202,7 @@ impl Forecaster {
                     .collect();
                 let out = head.net.forward(&rgb, &flow, latest, h, w);
                 let depth = logit_to_depth(
-                    &out.logit.to_kind(Kind::Float),
+                    &out.published_logit().to_kind(Kind::Float),
                     self.config.min_depth,
                     self.config.max_depth,
                 );

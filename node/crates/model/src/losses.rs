@@ -242,9 +242,38 @@ pub fn far_prior(logit: &Tensor, label: &Tensor, far_logit: f64) -> Tensor {
     ((logit - far_logit).relu() * &label).sum(Kind::Float) / (label.sum(Kind::Float) + 1.0)
 }
 
+/// Balanced binary cross-entropy of a sky logit (B x 1 x H x W, positive: sky): the mean of
+/// `softplus(-x)` over the `sky` pixels plus the mean of `softplus(x)` over the `surface`
+/// pixels (both 1 or 0; pixels in neither are unlabelled, a pixel in both counts twice).
+/// Balanced because the surfaces below the horizon outnumber the labelled sky.
+pub fn sky_bce(logit: &Tensor, sky: &Tensor, surface: &Tensor) -> Tensor {
+    let mean_over = |loss: Tensor, m: &Tensor| {
+        let m = m.detach();
+        (loss * &m).sum(Kind::Float) / (m.sum(Kind::Float) + 1.0)
+    };
+    mean_over(logit.neg().softplus(), sky) + mean_over(logit.softplus(), surface)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sky_bce_falls_as_the_logit_agrees_with_the_labels_and_ignores_the_rest() {
+        // Pixel 0 sky, pixel 1 surface, pixel 2 unlabelled.
+        let sky = Tensor::from_slice(&[1f32, 0., 0.]).view([1, 1, 1, 3]);
+        let surface = Tensor::from_slice(&[0f32, 1., 0.]).view([1, 1, 1, 3]);
+        let at = |v: [f32; 3]| {
+            sky_bce(&Tensor::from_slice(&v).view([1, 1, 1, 3]), &sky, &surface).double_value(&[])
+        };
+        let right = at([4.0, -4.0, 0.0]);
+        let wrong = at([-4.0, 4.0, 0.0]);
+        assert!(right < 0.02 && wrong > 4.0, "{right} {wrong}");
+        // The unlabelled pixel changes nothing.
+        assert!((at([4.0, -4.0, 9.0]) - right).abs() < 1e-9);
+        // At logit 0 each labelled pixel costs ln 2, halved by the +1 of its mean.
+        assert!((at([0.0, 0.0, 0.0]) - 2f64.ln()).abs() < 1e-6);
+    }
 
     #[test]
     fn ssim_of_an_image_with_itself_is_one() {

@@ -112,6 +112,63 @@ pub struct DepthDecoder {
     fuse: Vec<nn::Conv2D>,
     out: nn::Conv2D,
     image_skip: bool,
+    sky: Option<SkyHead>,
+    sky_threshold: f64,
+}
+
+/// Name of the sky head's variables' folder under the depth decoder's.
+pub const SKY_HEAD_PATH: &str = "sky";
+
+/// Hidden width of [`SkyHead`].
+const SKY_HEAD_CHANNELS: i64 = 16;
+
+/// Logit a sky pixel's published disparity is set to: the disparity mapping's far end
+/// (`max_depth`), beyond `far_depth`, so it is published +inf.
+pub const SKY_DISPARITY_LOGIT: f64 = -30.0;
+
+/// The sky logit of every pixel (positive: no surface within range), from the depth
+/// decoder's last features and the normalised image, three 3x3 convs. Its input is detached:
+/// the depth is trained by view synthesis only, and a label that pushed sky pixels through
+/// the shared features spread to the far surfaces beside them (README: A sky head).
+#[derive(Debug)]
+struct SkyHead {
+    convs: [nn::Conv2D; 3],
+}
+
+impl SkyHead {
+    fn new(p: nn::Path, features: i64) -> Self {
+        let c = SKY_HEAD_CHANNELS;
+        SkyHead {
+            convs: [
+                conv(&p / "sky0", features + IMAGE_SKIP_CHANNELS, c, 3, 1),
+                conv(&p / "sky1", c, c, 3, 1),
+                conv(&p / "sky2", c, 1, 3, 1),
+            ],
+        }
+    }
+
+    fn forward(&self, features: &Tensor, image: &Tensor) -> Tensor {
+        let s = features.size();
+        let image = if image.size()[2..] == s[2..] {
+            image.shallow_clone()
+        } else {
+            upsample_to(image, s[2], s[3])
+        };
+        let x = Tensor::cat(&[features.detach(), image.to_kind(features.kind())], 1);
+        let x = self.convs[0].forward(&x).elu();
+        let x = self.convs[1].forward(&x).elu();
+        self.convs[2].forward(&x)
+    }
+}
+
+/// The published disparity logit: `logit` with the pixels whose `sky` logit lies above
+/// `threshold` set to [`SKY_DISPARITY_LOGIT`] (so +inf once published); `logit` itself
+/// without a sky head.
+pub fn sky_to_far(logit: &Tensor, sky: Option<&Tensor>, threshold: f64) -> Tensor {
+    match sky {
+        Some(sky) => logit.where_self(&sky.le(threshold), &logit.full_like(SKY_DISPARITY_LOGIT)),
+        None => logit.shallow_clone(),
+    }
 }
 
 /// Channels of the image that [`DepthDecoder`]'s last stage sees with `image_skip`.
@@ -121,6 +178,18 @@ impl DepthDecoder {
     /// `image_skip`: the last stage also sees the (normalised) image, see
     /// [`ModelConfig::decoder_image_skip`].
     pub fn new(p: nn::Path, enc: &[i64], dec: &[i64], image_skip: bool) -> Self {
+        Self::with_sky(p, enc, dec, image_skip, None)
+    }
+
+    /// [`DepthDecoder::new`], with a sky head if `sky` holds its threshold
+    /// ([`ModelConfig::sky_head`], [`ModelConfig::sky_threshold`]).
+    pub fn with_sky(
+        p: nn::Path,
+        enc: &[i64],
+        dec: &[i64],
+        image_skip: bool,
+        sky: Option<f64>,
+    ) -> Self {
         let n = enc.len();
         let mut up = Vec::new();
         let mut fuse = Vec::new();
@@ -139,12 +208,34 @@ impl DepthDecoder {
             fuse,
             out: conv(&p / "disp", dec[0], 1, 3, 1),
             image_skip,
+            sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0])),
+            sky_threshold: sky.unwrap_or(0.0),
         }
+    }
+
+    /// Whether the decoder has a sky head.
+    pub fn has_sky(&self) -> bool {
+        self.sky.is_some()
+    }
+
+    /// The sky logit above which the published depth is +inf.
+    pub fn sky_threshold(&self) -> f64 {
+        self.sky_threshold
     }
 
     /// Disparity logit from the encoder's features and `image`, the normalised image at
     /// full resolution (B x 3 x H x W; read only with `image_skip`).
     pub fn forward(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
+        self.forward_parts(feats, image, false).0
+    }
+
+    /// The disparity logit and, with `sky` and a sky head, the sky logit (B x 1 x H x W).
+    pub fn forward_parts(
+        &self,
+        feats: &[Tensor],
+        image: &Tensor,
+        sky: bool,
+    ) -> (Tensor, Option<Tensor>) {
         let n = feats.len();
         let mut x = feats[n - 1].shallow_clone();
         for (i, l) in (0..n).rev().enumerate() {
@@ -162,7 +253,18 @@ impl DepthDecoder {
             }
             x = self.fuse[i].forward(&x).elu();
         }
-        self.out.forward(&x)
+        let sky = self
+            .sky
+            .as_ref()
+            .filter(|_| sky)
+            .map(|h| h.forward(&x, image));
+        (self.out.forward(&x), sky)
+    }
+
+    /// The published disparity logit ([`sky_to_far`] of the sky head, when there is one).
+    pub fn forward_published(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
+        let (logit, sky) = self.forward_parts(feats, image, true);
+        sky_to_far(&logit, sky.as_ref(), self.sky_threshold)
     }
 }
 
@@ -239,11 +341,12 @@ impl Oracle {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Self {
         Oracle {
             encoder: RgbEncoder::new(p / "rgb_encoder", cfg),
-            decoder: DepthDecoder::new(
+            decoder: DepthDecoder::with_sky(
                 p / "depth_decoder",
                 &cfg.rgb_channels,
                 &cfg.decoder_channels,
                 cfg.decoder_image_skip,
+                cfg.sky_head.then_some(cfg.sky_threshold),
             ),
         }
     }
@@ -252,6 +355,13 @@ impl Oracle {
     pub fn forward(&self, image: &Tensor) -> Tensor {
         let image = normalise(image);
         self.decoder.forward(&self.encoder.forward(&image), &image)
+    }
+
+    /// The disparity logit and, with a sky head, the sky logit of images B x 3 x H x W.
+    pub fn forward_parts(&self, image: &Tensor) -> (Tensor, Option<Tensor>) {
+        let image = normalise(image);
+        self.decoder
+            .forward_parts(&self.encoder.forward(&image), &image, true)
     }
 }
 
@@ -602,6 +712,18 @@ pub struct DeFNetOutput {
     pub flow: Tensor,
     /// Forecast RGB features of every level (what Eq. 2 of the paper regresses).
     pub features: Vec<Tensor>,
+    /// Sky logit of the forecast frame (B x 1 x H x W; positive: no surface within range),
+    /// with a sky head.
+    pub sky: Option<Tensor>,
+    /// The sky logit above which the published depth is +inf.
+    pub sky_threshold: f64,
+}
+
+impl DeFNetOutput {
+    /// The published disparity logit: [`sky_to_far`] of the fused one.
+    pub fn published_logit(&self) -> Tensor {
+        sky_to_far(&self.logit, self.sky.as_ref(), self.sky_threshold)
+    }
 }
 
 impl DeFNet {
@@ -615,11 +737,12 @@ impl DeFNet {
                 cfg.warp_refine,
             ),
             flow_forecaster: FlowForecaster::new(p / "flow_forecaster", &cfg.flow_channels),
-            depth_decoder: DepthDecoder::new(
+            depth_decoder: DepthDecoder::with_sky(
                 p / "depth_decoder",
                 &cfg.rgb_channels,
                 &cfg.decoder_channels,
                 cfg.decoder_image_skip,
+                cfg.sky_head.then_some(cfg.sky_threshold),
             ),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",
@@ -649,13 +772,15 @@ impl DeFNet {
         width: i64,
     ) -> DeFNetOutput {
         let feats = self.rgb_forecaster.forward(rgb);
-        let logit = self.depth_decoder.forward(&feats, image_t);
+        let (logit, sky) = self.depth_decoder.forward_parts(&feats, image_t, true);
         if !self.use_flow {
             let s = logit.size();
             return DeFNetOutput {
                 logit: logit.shallow_clone(),
                 flow: Tensor::zeros([s[0], 2, s[2], s[3]], (logit.kind(), logit.device())),
                 features: feats,
+                sky,
+                sky_threshold: self.depth_decoder.sky_threshold(),
             };
         }
         let flow_feats = self.flow_forecaster.forward(flow);
@@ -670,6 +795,70 @@ impl DeFNet {
             logit: fused,
             flow,
             features: feats,
+            sky,
+            sky_threshold: self.depth_decoder.sky_threshold(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+
+    #[test]
+    fn a_positive_sky_logit_publishes_infinity_and_the_rest_is_unchanged() {
+        let cfg = ModelConfig::tiny(0);
+        let logit = Tensor::from_slice(&[1.5f32, -2.0, 0.3]);
+        let sky = Tensor::from_slice(&[0.7f32, -0.1, 0.0]);
+        let published = sky_to_far(&logit, Some(&sky), 0.0);
+        let depth = far_to_infinity(
+            &logit_to_depth(&published, cfg.min_depth, cfg.max_depth),
+            cfg.far_depth,
+        );
+        let raw = logit_to_depth(&logit, cfg.min_depth, cfg.max_depth);
+        let d = |t: &Tensor, i: i64| t.double_value(&[i]);
+        assert!(d(&depth, 0).is_infinite());
+        assert_eq!(d(&depth, 1), d(&raw, 1));
+        assert_eq!(d(&depth, 2), d(&raw, 2));
+        assert_eq!(sky_to_far(&logit, None, 0.0).double_value(&[0]), 1.5);
+        // A higher threshold keeps the surface.
+        let kept = sky_to_far(&logit, Some(&sky), 1.0);
+        assert_eq!(kept.double_value(&[0]), 1.5);
+    }
+
+    #[test]
+    fn the_sky_head_sends_no_gradient_into_the_depth_network() {
+        tch::manual_seed(1);
+        let cfg = ModelConfig {
+            sky_head: true,
+            ..ModelConfig::tiny(0)
+        };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let oracle = Oracle::new(&vs.root(), &cfg);
+        let image = Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
+        let (logit, sky) = oracle.forward_parts(&image);
+        let sky = sky.expect("a sky head");
+        assert_eq!(sky.size(), logit.size());
+        sky.square().sum(Kind::Float).backward();
+        let (mut head, mut depth) = (0, 0);
+        for (name, v) in vs.variables() {
+            let g = v.grad();
+            let moved = g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0;
+            if name.split('.').any(|p| p == SKY_HEAD_PATH) {
+                assert!(moved, "{name}: the head itself got no gradient");
+                head += 1;
+            } else {
+                assert!(
+                    !moved,
+                    "{name}: the sky head's loss reached the depth network"
+                );
+                depth += 1;
+            }
+        }
+        assert!(
+            head == 6 && depth > 10,
+            "{head} head, {depth} other variables"
+        );
     }
 }

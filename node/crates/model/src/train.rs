@@ -6,10 +6,10 @@ use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
 use super::geometry::{above_horizon, parallax, rigid_flow};
 use super::losses::{
-    far_prior, logit_prior, pose_consistency, pyramid_photometric_loss, smoothness, LossWeights,
-    Views,
+    far_prior, logit_prior, pose_consistency, pyramid_photometric_loss, sky_bce, smoothness,
+    LossWeights, Views,
 };
-use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use super::nets::{logit_to_depth, normalise, DeFNet, Oracle, SKY_HEAD_PATH};
 use super::pose::{PoseNet, PoseNetOptions};
 use crate::weights::WeightFile;
 use anyhow::{Context, Result};
@@ -127,9 +127,10 @@ pub struct TrainOptions {
     /// start is that Oracle exactly.
     #[serde(default)]
     pub decoder_image_skip: bool,
-    /// Oracle stage: start from the weights in this file (every variable whose name and shape
-    /// match: the depth net of any Oracle, and the pose net of a learned-pose one), e.g. to
-    /// fine-tune the shipped Oracle on drives of your own.
+    /// Start from the weights in this file (every variable whose name and shape match): for
+    /// the Oracle stage the depth net of any Oracle, and the pose net of a learned-pose one,
+    /// e.g. to fine-tune the shipped Oracle on drives of your own; for the forecast stage a
+    /// forecaster of the same horizon, loaded over the warm start from the Oracle.
     #[serde(default)]
     pub init: Option<PathBuf>,
     /// Learned poses: the factor on the pose net's translation output (depth units per unit
@@ -202,6 +203,20 @@ pub struct TrainOptions {
     /// flow's error: the rendered flow is exact, an estimated one is not.
     #[serde(default = "default_sky_max_parallax_px")]
     pub sky_max_parallax_px: f64,
+    /// Odometry poses: weight of the sky head's loss ([`ModelConfig::sky_head`]; an Oracle
+    /// trained with it gets the head, and its forecasters inherit it). A balanced binary
+    /// cross-entropy of the head's logit against self-supervised labels: sky where
+    /// [`TrainOptions::sky_prior`] would push (its label, with the same thresholds), surface
+    /// below the horizon of a level camera and wherever the input flow shows more than
+    /// [`SKY_SURFACE_PARALLAX_PX`] of parallax (finite depth, or an object that moves).
+    /// The rest is unlabelled. The head reads detached features, so the depth's own
+    /// training is the same with it or without. 0: off (files from before it).
+    #[serde(default)]
+    pub sky_head: f64,
+    /// Only the sky head trains: every other variable keeps its initial weights (`init`),
+    /// e.g. to give a trained set a sky head without changing its depth.
+    #[serde(default)]
+    pub sky_head_only: bool,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -229,6 +244,11 @@ fn default_sky_max_parallax_px() -> f64 {
 /// Travel over the widest baseline below which [`TrainOptions::sky_prior`] skips a sample,
 /// metres: a camera standing still sees everything match itself unwarped.
 pub const SKY_MIN_TRAVEL_M: f64 = 1.0;
+
+/// Parallax (pixels, between the target and its next frame, from the input flow) above which
+/// [`TrainOptions::sky_head`] labels a pixel as a surface: ten times the sky's threshold, so
+/// that the input flow's error (or a surface just short of infinity) labels neither.
+pub const SKY_SURFACE_PARALLAX_PX: f64 = 0.5;
 
 /// Default of [`TrainOptions::flow_consistency`].
 pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
@@ -299,6 +319,8 @@ impl TrainOptions {
             mask_out_of_view: false,
             sky_prior: 0.0,
             sky_max_parallax_px: DEFAULT_SKY_MAX_PARALLAX_PX,
+            sky_head: 0.0,
+            sky_head_only: false,
             resume: false,
         }
     }
@@ -327,6 +349,9 @@ pub struct LogLine {
     /// Flow-consistency error (robust, pixels); 0 when the term is off.
     #[serde(default)]
     pub flow_consistency: f64,
+    /// The sky head's balanced cross-entropy; 0 when it is off.
+    #[serde(default)]
+    pub sky_head: f64,
 }
 
 /// A batch of CPU tensors on the training device.
@@ -386,7 +411,8 @@ fn view_synthesis_loss(
     cfg: &ModelConfig,
     device: tch::Device,
     pose: Option<(&PoseNet, bool)>,
-) -> (Tensor, [f64; 4]) {
+    sky_logit: Option<&Tensor>,
+) -> (Tensor, [f64; 5]) {
     let target = stack(
         &batch
             .iter()
@@ -457,8 +483,10 @@ fn view_synthesis_loss(
         )
     };
     let (mut photo, mask) = photometric(&sources, &poses);
-    // For the sky prior: pixels no baseline shows parallax for, and the poses of the widest.
-    let sky = opt.sky_prior > 0.0 && pose.is_none();
+    // For the sky prior and the sky head: pixels no baseline shows parallax for, and the
+    // poses of the widest.
+    let sky_head = sky_logit.filter(|_| opt.sky_head > 0.0 && pose.is_none());
+    let sky = (opt.sky_prior > 0.0 || sky_head.is_some()) && pose.is_none();
     let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
     if opt.wide_baseline > 0 && pose.is_none() {
@@ -503,6 +531,7 @@ fn view_synthesis_loss(
             device,
         )
     });
+    let mut sky_err = 0.0;
     if let (Some(unexplained), Some(clean)) = (&unexplained, &next_flow) {
         let (h, w) = (logit.size()[2], logit.size()[3]);
         let travel = widest
@@ -517,15 +546,29 @@ fn view_synthesis_loss(
             .lt(opt.sky_max_parallax_px)
             .to_kind(Kind::Float);
         let label = above_horizon(&k, h, w, SKY_MARGIN_PX) * unexplained * still * travel;
-        let far = depth_to_logit(
-            0.5 * (cfg.far_depth + cfg.max_depth),
-            cfg.min_depth,
-            cfg.max_depth,
-        );
-        loss += far_prior(logit, &label, far) * opt.sky_prior;
+        if opt.sky_prior > 0.0 {
+            let far = depth_to_logit(
+                0.5 * (cfg.far_depth + cfg.max_depth),
+                cfg.min_depth,
+                cfg.max_depth,
+            );
+            loss += far_prior(logit, &label, far) * opt.sky_prior;
+        }
+        if let Some(sky) = sky_head {
+            // Below the horizon nothing is sky (a level camera on a flat road); a pixel whose
+            // flow is not that of infinity is at finite depth or moves: not sky either.
+            let below: Tensor = 1.0 - above_horizon(&k, h, w, -SKY_MARGIN_PX);
+            let moves = parallax(clean, &poses[1], &k)
+                .gt(SKY_SURFACE_PARALLAX_PX)
+                .to_kind(Kind::Float);
+            let surface = below.maximum(&moves);
+            let bce = sky_bce(sky, &label, &surface);
+            sky_err = bce.double_value(&[]);
+            loss += bce * opt.sky_head;
+        }
     }
     let mut flow_err = 0.0;
-    if opt.flow_consistency > 0.0 {
+    if opt.flow_consistency > 0.0 && !opt.sky_head_only {
         if let Some(clean) = &next_flow {
             let observed = noisy_flow(clean, opt.flow_noise);
             let rigid = rigid_flow(&depth, &poses[1], &k);
@@ -565,6 +608,7 @@ fn view_synthesis_loss(
             smooth.double_value(&[]),
             kept,
             flow_err,
+            sky_err,
         ],
     )
 }
@@ -718,6 +762,7 @@ pub fn train(
             let vs = nn::VarStore::new(device);
             let mut cfg = ModelConfig::of(opt.preset, 0);
             cfg.decoder_image_skip |= opt.decoder_image_skip;
+            cfg.sky_head |= opt.sky_head > 0.0;
             let o = Oracle::new(&vs.root(), &cfg);
             (vs, o, cfg)
         }
@@ -755,6 +800,18 @@ pub fn train(
     };
     let opt = &opt;
     let pose_trains = opt.stage == Stage::Oracle;
+    anyhow::ensure!(
+        opt.sky_head == 0.0 || opt.pose_source == PoseSource::Odometry,
+        "sky_head needs odometry poses: its travel threshold is in metres"
+    );
+    anyhow::ensure!(
+        opt.sky_head == 0.0 || cfg.sky_head,
+        "sky_head: the Oracle has no sky head (train one with sky_head first)"
+    );
+    anyhow::ensure!(
+        !opt.sky_head_only || opt.sky_head > 0.0,
+        "sky_head_only needs a sky_head weight: nothing else would train"
+    );
     if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
         let tensors = Tensor::read_safetensors(init)
             .with_context(|| format!("reading the initial weights {}", init.display()))?;
@@ -821,6 +878,17 @@ pub fn train(
             // Warm start: the Oracle's decoder (its encoder stays shared and frozen).
             let copied = copy_matching(&vs, &oracle_vs);
             tracing::info!(copied, "warm-started DeFNet from the Oracle");
+            if let Some(init) = &opt.init {
+                let tensors = Tensor::read_safetensors(init)
+                    .with_context(|| format!("reading the initial weights {}", init.display()))?;
+                let copied = copy_named(&vs, tensors);
+                anyhow::ensure!(
+                    copied > 0,
+                    "{}: no variable matches this forecaster",
+                    init.display()
+                );
+                tracing::info!(copied, of = vs.len(), init = %init.display(), "initial weights");
+            }
             Some(d)
         }
     };
@@ -840,6 +908,16 @@ pub fn train(
         tracing::info!(step = c.step, "resuming from checkpoint");
     }
     let trained_vs: &nn::VarStore = trained_vs;
+    if opt.sky_head_only {
+        let mut frozen = 0;
+        for (name, v) in trained_vs.variables() {
+            if !name.split('.').any(|part| part == SKY_HEAD_PATH) {
+                let _ = v.set_requires_grad(false);
+                frozen += 1;
+            }
+        }
+        tracing::info!(frozen, of = trained_vs.len(), "only the sky head trains");
+    }
     let mut optimizer = nn::Adam::default().build(trained_vs, opt.lr)?;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -873,7 +951,7 @@ pub fn train(
                         .collect::<Vec<_>>(),
                     device,
                 );
-                let logit = oracle.forward(&img);
+                let (logit, sky) = oracle.forward_parts(&img);
                 let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
                 view_synthesis_loss(
                     &seqs,
@@ -883,6 +961,7 @@ pub fn train(
                     &cfg,
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
+                    sky.as_ref(),
                 )
             }
             Some(net) => {
@@ -927,8 +1006,9 @@ pub fn train(
                     &cfg,
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
+                    out.sky.as_ref(),
                 );
-                if opt.distill > 0.0 || opt.feature_loss > 0.0 {
+                if (opt.distill > 0.0 || opt.feature_loss > 0.0) && !opt.sky_head_only {
                     let future = stack(
                         &b.iter()
                             .map(|(s, t, _)| &seqs[*s].frames[*t].image)
@@ -973,6 +1053,7 @@ pub fn train(
             smoothness: terms[1],
             automask_kept: terms[2],
             flow_consistency: terms[3],
+            sky_head: terms[4],
         };
         writeln!(log, "{}", serde_json::to_string(&line)?)?;
         progress.set_position(step as u64);
