@@ -553,6 +553,17 @@ fn a_wide_baseline_and_the_out_of_view_mask_change_the_photometric_term() {
     assert!(!ok && err.contains("wide_baseline"), "{err}");
 }
 
+/// Oracle runs that label sky: odometry poses, a fixed seed, a baseline wide enough to
+/// travel the labels' metre.
+const SKY_RUN: [&str; 6] = [
+    "--seed",
+    "3",
+    "--pose-source",
+    "odometry",
+    "--wide-baseline",
+    "3",
+];
+
 #[test]
 fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
@@ -567,16 +578,7 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
     };
     // The same seed draws the same first batch; from scratch the sky starts near, above
     // the far end, so the prior has something to push.
-    let args = [
-        "--steps",
-        "1",
-        "--seed",
-        "3",
-        "--pose-source",
-        "odometry",
-        "--wide-baseline",
-        "3",
-    ];
+    let args = [&["--steps", "1"][..], &SKY_RUN].concat();
     let base = dir.path().join("base");
     let (ok, err) = train_oracle(&full, &base, &args);
     assert!(ok, "{err}");
@@ -610,16 +612,7 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect()
     };
-    let args = [
-        "--steps",
-        "2",
-        "--seed",
-        "3",
-        "--pose-source",
-        "odometry",
-        "--wide-baseline",
-        "3",
-    ];
+    let args = [&["--steps", "2"][..], &SKY_RUN].concat();
     let base = dir.path().join("base");
     let (ok, err) = train_oracle(&full, &base, &args);
     assert!(ok, "{err}");

@@ -402,17 +402,18 @@ fn odometry_poses(
         .collect()
 }
 
-/// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses.
+/// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses;
+/// `prediction` is that logit and, with a sky head, the sky logit.
 fn view_synthesis_loss(
     seqs: &[Sequence],
     batch: &[(usize, usize, [usize; 2])],
-    logit: &Tensor,
+    prediction: (&Tensor, Option<&Tensor>),
     opt: &TrainOptions,
     cfg: &ModelConfig,
     device: tch::Device,
     pose: Option<(&PoseNet, bool)>,
-    sky_logit: Option<&Tensor>,
 ) -> (Tensor, [f64; 5]) {
+    let (logit, sky_logit) = prediction;
     let target = stack(
         &batch
             .iter()
@@ -693,6 +694,17 @@ fn copy_named(dst: &nn::VarStore, src: impl IntoIterator<Item = (String, Tensor)
     n
 }
 
+/// Copies the tensors of the weight file `init` onto the variables of `vs` that match them
+/// ([`copy_named`]); an error names `what` when none does.
+fn load_initial(vs: &nn::VarStore, init: &Path, what: &str) -> Result<()> {
+    let tensors = Tensor::read_safetensors(init)
+        .with_context(|| format!("reading the initial weights {}", init.display()))?;
+    let copied = copy_named(vs, tensors);
+    anyhow::ensure!(copied > 0, "{}: no variable matches {what}", init.display());
+    tracing::info!(copied, of = vs.len(), init = %init.display(), "initial weights");
+    Ok(())
+}
+
 /// Loads an Oracle (weights + config) onto `device`, frozen: a path `NAME.safetensors` (config
 /// in `NAME.json`) or a [`WeightFile`].
 pub fn load_oracle_on(
@@ -813,15 +825,7 @@ pub fn train(
         "sky_head_only needs a sky_head weight: nothing else would train"
     );
     if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
-        let tensors = Tensor::read_safetensors(init)
-            .with_context(|| format!("reading the initial weights {}", init.display()))?;
-        let copied = copy_named(&oracle_vs, tensors);
-        anyhow::ensure!(
-            copied > 0,
-            "{}: no variable matches this preset's Oracle",
-            init.display()
-        );
-        tracing::info!(copied, of = oracle_vs.len(), init = %init.display(), "initial weights");
+        load_initial(&oracle_vs, init, "this preset's Oracle")?;
     }
     anyhow::ensure!(
         opt.flow_robust_px > 0.0,
@@ -879,15 +883,7 @@ pub fn train(
             let copied = copy_matching(&vs, &oracle_vs);
             tracing::info!(copied, "warm-started DeFNet from the Oracle");
             if let Some(init) = &opt.init {
-                let tensors = Tensor::read_safetensors(init)
-                    .with_context(|| format!("reading the initial weights {}", init.display()))?;
-                let copied = copy_named(&vs, tensors);
-                anyhow::ensure!(
-                    copied > 0,
-                    "{}: no variable matches this forecaster",
-                    init.display()
-                );
-                tracing::info!(copied, of = vs.len(), init = %init.display(), "initial weights");
+                load_initial(&vs, init, "this forecaster")?;
             }
             Some(d)
         }
@@ -956,12 +952,11 @@ pub fn train(
                 view_synthesis_loss(
                     &seqs,
                     &b,
-                    &logit,
+                    (&logit, sky.as_ref()),
                     opt,
                     &cfg,
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
-                    sky.as_ref(),
                 )
             }
             Some(net) => {
@@ -1001,12 +996,11 @@ pub fn train(
                 let (mut loss, terms) = view_synthesis_loss(
                     &seqs,
                     &b,
-                    &out.logit,
+                    (&out.logit, out.sky.as_ref()),
                     opt,
                     &cfg,
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
-                    out.sky.as_ref(),
                 );
                 if (opt.distill > 0.0 || opt.feature_loss > 0.0) && !opt.sky_head_only {
                     let future = stack(
