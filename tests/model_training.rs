@@ -700,6 +700,26 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let f = &log_of(&head_only, "defnet_k5")[0];
     assert!(f["sky_head"].as_f64().unwrap() > 0.0, "{f}");
+    // Without training it, a copied head would publish +inf from features it never saw.
+    let o = defnet()
+        .args([
+            "train",
+            "--stage",
+            "forecast",
+            "--horizons",
+            "5",
+            "--batch",
+            "2",
+        ])
+        .args(["--steps", "1", "--pose-source", "odometry"])
+        .arg("--data")
+        .arg(&full)
+        .arg("--out")
+        .arg(&head_only)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("sky_head"), "{err}");
     // Learned poses: refused, naming the option.
     let (ok, err) = train_oracle(
         &bag,

@@ -820,6 +820,12 @@ pub fn train(
         opt.sky_head == 0.0 || cfg.sky_head,
         "sky_head: the Oracle has no sky head (train one with sky_head first)"
     );
+    // A forecaster's decoder moves away from the Oracle's, so a head copied from it and left
+    // untrained would decide what is published +inf on features it never saw.
+    anyhow::ensure!(
+        opt.stage == Stage::Oracle || !cfg.sky_head || opt.sky_head > 0.0,
+        "the Oracle has a sky head: its forecasters must train theirs (sky_head > 0)"
+    );
     anyhow::ensure!(
         !opt.sky_head_only || opt.sky_head > 0.0,
         "sky_head_only needs a sky_head weight: nothing else would train"
