@@ -673,51 +673,32 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
         "{moved} head tensors moved, {kept} kept"
     );
     // The forecasters inherit the head and train it on frame t+k's labels.
-    let o = defnet()
-        .args([
-            "train",
-            "--stage",
-            "forecast",
-            "--horizons",
-            "5",
-            "--batch",
-            "2",
-        ])
-        .args([
-            "--steps",
-            "1",
-            "--pose-source",
-            "odometry",
-            "--sky-head",
-            "1",
-        ])
-        .arg("--data")
-        .arg(&full)
-        .arg("--out")
-        .arg(&head_only)
-        .output()
-        .unwrap();
+    let forecast = |extra: &[&str]| {
+        defnet()
+            .args([
+                "train",
+                "--stage",
+                "forecast",
+                "--horizons",
+                "5",
+                "--batch",
+                "2",
+            ])
+            .args(["--steps", "1", "--pose-source", "odometry"])
+            .args(extra)
+            .arg("--data")
+            .arg(&full)
+            .arg("--out")
+            .arg(&head_only)
+            .output()
+            .unwrap()
+    };
+    let o = forecast(&["--sky-head", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let f = &log_of(&head_only, "defnet_k5")[0];
     assert!(f["sky_head"].as_f64().unwrap() > 0.0, "{f}");
     // Without training it, a copied head would publish +inf from features it never saw.
-    let o = defnet()
-        .args([
-            "train",
-            "--stage",
-            "forecast",
-            "--horizons",
-            "5",
-            "--batch",
-            "2",
-        ])
-        .args(["--steps", "1", "--pose-source", "odometry"])
-        .arg("--data")
-        .arg(&full)
-        .arg("--out")
-        .arg(&head_only)
-        .output()
-        .unwrap();
+    let o = forecast(&[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("sky_head"), "{err}");
     // Learned poses: refused, naming the option.
