@@ -148,17 +148,24 @@ impl SkyHead {
     }
 
     fn forward(&self, features: &Tensor, image: &Tensor) -> Tensor {
-        let s = features.size();
-        let image = if image.size()[2..] == s[2..] {
-            image.shallow_clone()
-        } else {
-            upsample_to(image, s[2], s[3])
-        };
-        let x = Tensor::cat(&[features.detach(), image.to_kind(features.kind())], 1);
+        let image = image_like(image, features);
+        let x = Tensor::cat(&[features.detach(), image], 1);
         let x = self.convs[0].forward(&x).elu();
         let x = self.convs[1].forward(&x).elu();
         self.convs[2].forward(&x)
     }
+}
+
+/// `image` at the size and kind of the feature map `x` (B x C x H x W), resampled only when
+/// the sizes differ.
+fn image_like(image: &Tensor, x: &Tensor) -> Tensor {
+    let s = x.size();
+    let image = if image.size()[2..] == s[2..] {
+        image.shallow_clone()
+    } else {
+        upsample_to(image, s[2], s[3])
+    };
+    image.to_kind(x.kind())
 }
 
 /// The published disparity logit: `logit` with the pixels whose `sky` logit lies above
@@ -213,11 +220,6 @@ impl DepthDecoder {
         }
     }
 
-    /// Whether the decoder has a sky head.
-    pub fn has_sky(&self) -> bool {
-        self.sky.is_some()
-    }
-
     /// The sky logit above which the published depth is +inf.
     pub fn sky_threshold(&self) -> f64 {
         self.sky_threshold
@@ -243,13 +245,7 @@ impl DepthDecoder {
             if l > 0 {
                 x = Tensor::cat(&[&x, &feats[l - 1]], 1);
             } else if self.image_skip {
-                let s = x.size();
-                let image = if image.size()[2..] == s[2..] {
-                    image.shallow_clone()
-                } else {
-                    upsample_to(image, s[2], s[3])
-                };
-                x = Tensor::cat(&[&x, &image.to_kind(x.kind())], 1);
+                x = Tensor::cat(&[&x, &image_like(image, &x)], 1);
             }
             x = self.fuse[i].forward(&x).elu();
         }

@@ -543,9 +543,8 @@ fn view_synthesis_loss(
             .to_kind(Kind::Float)
             .view([-1, 1, 1, 1]);
         // A textureless facade also matches itself unwarped; its flow still shows parallax.
-        let still = parallax(clean, &poses[1], &k)
-            .lt(opt.sky_max_parallax_px)
-            .to_kind(Kind::Float);
+        let shown = parallax(clean, &poses[1], &k);
+        let still = shown.lt(opt.sky_max_parallax_px).to_kind(Kind::Float);
         let label = above_horizon(&k, h, w, SKY_MARGIN_PX) * unexplained * still * travel;
         if opt.sky_prior > 0.0 {
             let far = depth_to_logit(
@@ -559,9 +558,7 @@ fn view_synthesis_loss(
             // Below the horizon nothing is sky (a level camera on a flat road); a pixel whose
             // flow is not that of infinity is at finite depth or moves: not sky either.
             let below: Tensor = 1.0 - above_horizon(&k, h, w, -SKY_MARGIN_PX);
-            let moves = parallax(clean, &poses[1], &k)
-                .gt(SKY_SURFACE_PARALLAX_PX)
-                .to_kind(Kind::Float);
+            let moves = shown.gt(SKY_SURFACE_PARALLAX_PX).to_kind(Kind::Float);
             let surface = below.maximum(&moves);
             let bce = sky_bce(sky, &label, &surface);
             sky_err = bce.double_value(&[]);
