@@ -280,7 +280,7 @@ fn paper_preset_runs_end_to_end_and_starts_as_copy_last() {
             net.encode_flow(&(Tensor::randn([1, 2, 64, 128], (Kind::Float, Device::Cpu)) * 3.0))
         })
         .collect();
-    let out = tch::no_grad(|| net.forward(&feats, &flows, &normalise(&frames[3]), 64, 128));
+    let out = tch::no_grad(|| net.forward(&feats, &flows, (&normalise(&frames[3]), None), 64, 128));
     assert_eq!(out.logit.size(), [1, 1, 64, 128]);
     let copy_last = tch::no_grad(|| oracle.forward(&frames[3]));
     let diff = (out.logit - copy_last).abs().max().double_value(&[]);

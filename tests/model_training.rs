@@ -47,11 +47,18 @@ fn without(src: &Path, dst: &Path, drop: &[&str]) {
 fn forecaster_starts_exactly_as_copy_last() {
     // With the decoder's image skip the forecast must read frame t's image, as the Oracle
     // on frame t does.
-    for (image_skip, sky_head) in [(false, false), (true, false), (false, true)] {
+    // A residual sky head starts as the Oracle's sky of frame t, which it is given.
+    for (image_skip, sky_head, sky_residual) in [
+        (false, false, false),
+        (true, false, false),
+        (false, true, false),
+        (false, true, true),
+    ] {
         tch::manual_seed(3);
         let cfg = ModelConfig {
             decoder_image_skip: image_skip,
             sky_head,
+            sky_residual,
             ..ModelConfig::tiny(5)
         };
         let ovs = nn::VarStore::new(tch::Device::Cpu);
@@ -70,8 +77,9 @@ fn forecaster_starts_exactly_as_copy_last() {
             .map(|f| oracle.encoder.forward(&normalise(f)))
             .collect();
         let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
-        let out = net.forward(&rgb, &fl, &normalise(&frames[3]), 64, 128);
         let (copy_last, copy_sky) = oracle.forward_parts(&frames[3]);
+        let sky_t = copy_sky.as_ref().filter(|_| sky_residual);
+        let out = net.forward(&rgb, &fl, (&normalise(&frames[3]), sky_t), 64, 128);
         let diff = (&out.logit - copy_last).abs().max().double_value(&[]);
         assert!(
             diff < 1e-5,
@@ -429,6 +437,10 @@ fn oracle_json(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("oracle.json")).unwrap()).unwrap()
 }
 
+fn forecaster_json(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("defnet_k5.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn drives_without_odometry_train_with_learned_poses() {
     let dir = tempfile::tempdir().unwrap();
@@ -695,6 +707,13 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     };
     let o = forecast(&["--sky-head", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = &log_of(&head_only, "defnet_k5")[0];
+    assert!(f["sky_head"].as_f64().unwrap() > 0.0, "{f}");
+    assert_eq!(forecaster_json(&head_only)["config"]["sky_residual"], false);
+    // Or they correct the Oracle's sky of frame t with a head of their own.
+    let o = forecast(&["--sky-head", "1", "--sky-residual"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(forecaster_json(&head_only)["config"]["sky_residual"], true);
     let f = &log_of(&head_only, "defnet_k5")[0];
     assert!(f["sky_head"].as_f64().unwrap() > 0.0, "{f}");
     // Without training it, a copied head would publish +inf from features it never saw.

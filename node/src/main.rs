@@ -626,6 +626,15 @@ struct TrainArgs {
     /// Only the sky head trains; the rest keeps its initial weights (`--init`).
     #[arg(long)]
     sky_head_only: bool,
+    /// Parallax above which the sky head's labels take a pixel for a surface (pixels between
+    /// neighbouring frames, from the input flow); between it and `--sky-parallax-px` a pixel
+    /// is unlabelled.
+    #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_SURFACE_PARALLAX_PX)]
+    sky_surface_parallax_px: f64,
+    /// Forecast stage, with `--sky-head`: each forecaster's sky head predicts a correction to
+    /// the Oracle's sky of frame t (starting as Copy-Last's sky) instead of its own.
+    #[arg(long)]
+    sky_residual: bool,
     /// Continue from existing checkpoints.
     #[arg(long)]
     resume: bool,
@@ -663,6 +672,8 @@ fn train(args: TrainArgs) -> Result<()> {
         o.sky_max_parallax_px = args.sky_parallax_px;
         o.sky_head = args.sky_head;
         o.sky_head_only = args.sky_head_only;
+        o.sky_surface_parallax_px = args.sky_surface_parallax_px;
+        o.sky_residual = args.sky_residual;
         if let Stage::Forecast { k, .. } = &o.stage {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;

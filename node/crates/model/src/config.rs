@@ -70,6 +70,12 @@ pub struct ModelConfig {
     /// for fewer surfaces published as sky; chosen on the val split.
     #[serde(default)]
     pub sky_threshold: f64,
+    /// A forecaster's sky head ([`ModelConfig::sky_head`]) predicts a correction to the
+    /// Oracle's sky logit of frame t, which it also reads, rather than the logit itself. The
+    /// correction's last conv starts at zero, so a forecast's sky starts as frame t's
+    /// (Copy-Last's), and training learns how the skyline moves. Off: files from before it.
+    #[serde(default)]
+    pub sky_residual: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -101,6 +107,7 @@ impl ModelConfig {
             decoder_image_skip: false,
             sky_head: false,
             sky_threshold: 0.0,
+            sky_residual: false,
         }
     }
 
@@ -128,6 +135,7 @@ impl ModelConfig {
             decoder_image_skip: false,
             sky_head: false,
             sky_threshold: 0.0,
+            sky_residual: false,
         }
     }
 

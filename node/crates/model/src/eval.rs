@@ -6,7 +6,7 @@ use super::config::ModelConfig;
 use super::data::{
     dataset_bags, load_sequence, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
 };
-use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, DeFNet, Oracle};
+use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, sky_to_far, DeFNet, Oracle};
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
 use super::train::{load_checkpoint, load_oracle, PoseSource};
@@ -690,6 +690,12 @@ pub fn evaluate(
         .iter()
         .map(|p| load_forecaster(p).map(|x| x.0))
         .collect::<Result<_>>()?;
+    if let Some(n) = nets
+        .iter()
+        .find(|n| n.net.depth_decoder.sky_residual() && !cfg.sky_head)
+    {
+        anyhow::bail!("{} corrects the Oracle's sky, but the oracle has no sky head", n.name);
+    }
     let bags = dataset_bags(data, split)?;
     anyhow::ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
     let mut means: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
@@ -713,17 +719,19 @@ pub fn evaluate(
                 .iter()
                 .map(|i| oracle.encoder.forward(i))
                 .collect();
-            let oracle_depth: Vec<Tensor> = feats
+            // The Oracle's sky logits are kept for the forecasters that correct them.
+            let (oracle_depth, oracle_sky): (Vec<Tensor>, Vec<Option<Tensor>>) = feats
                 .iter()
                 .zip(&normalised)
                 .map(|(f, i)| {
-                    logit_to_depth(
-                        &oracle.decoder.forward_published(f, i),
-                        cfg.min_depth,
-                        cfg.max_depth,
+                    let (logit, sky) = oracle.decoder.forward_parts(f, i, Some(None));
+                    let published = sky_to_far(&logit, sky.as_ref(), oracle.decoder.sky_threshold());
+                    (
+                        logit_to_depth(&published, cfg.min_depth, cfg.max_depth),
+                        sky,
                     )
                 })
-                .collect();
+                .unzip();
             // The Oracle on every frame with ground truth: the depth of the current frame,
             // the bound on every forecast (`k0`).
             for (t, d) in oracle_depth.iter().enumerate() {
@@ -820,7 +828,8 @@ pub fn evaluate(
                             .iter()
                             .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
                             .collect();
-                        let out = net.net.forward(&rgb, &fl, &normalised[t], h, w);
+                        let out =
+                            net.net.forward(&rgb, &fl, (&normalised[t], oracle_sky[t].as_ref()), h, w);
                         let depth =
                             logit_to_depth(&out.published_logit(), cfg.min_depth, cfg.max_depth);
                         let label = if net.name == crate::weights::forecaster_name(k) {

@@ -89,6 +89,9 @@ impl Forecaster {
                     config.height
                 );
             }
+            if cfg.sky_residual && !config.sky_head {
+                bail!("{file} corrects the Oracle's sky, but the oracle has no sky head");
+            }
             heads.push(Head { k, net, _vs: vs });
         }
         Ok(Self::assemble(
@@ -185,9 +188,22 @@ impl Forecaster {
     fn forecast(&self, frames: &[&Cached]) -> Vec<Forecast> {
         let (h, w) = (self.config.height, self.config.width);
         // No window, no forecast (both callers pass a full one).
-        let Some(latest) = frames.last().map(|c| &c.image) else {
+        let Some(last) = frames.last() else {
             return Vec::new();
         };
+        let latest = &last.image;
+        // The Oracle's sky of frame t, once for every head that corrects it.
+        let sky_t = self
+            .heads
+            .iter()
+            .any(|h| h.net.depth_decoder.sky_residual())
+            .then(|| {
+                self.oracle
+                    .decoder
+                    .forward_parts(&last.rgb, latest, Some(None))
+                    .1
+            })
+            .flatten();
         self.heads
             .iter()
             .enumerate()
@@ -200,7 +216,7 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                let out = head.net.forward(&rgb, &flow, latest, h, w);
+                let out = head.net.forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w);
                 let depth = logit_to_depth(
                     &out.published_logit().to_kind(Kind::Float),
                     self.config.min_depth,

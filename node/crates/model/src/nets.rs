@@ -133,26 +133,50 @@ pub const SKY_DISPARITY_LOGIT: f64 = -30.0;
 #[derive(Debug)]
 struct SkyHead {
     convs: [nn::Conv2D; 3],
+    residual: bool,
 }
 
+/// Name of a residual [`SkyHead`]'s last conv ([`ModelConfig::sky_residual`]): not the plain
+/// head's, so that the warm start from the Oracle leaves it at zero.
+const SKY_RESIDUAL_OUT: &str = "sky_residual";
+
 impl SkyHead {
-    fn new(p: nn::Path, features: i64) -> Self {
+    fn new(p: nn::Path, features: i64, residual: bool) -> Self {
         let c = SKY_HEAD_CHANNELS;
+        // The residual head also reads the sky logit it corrects.
+        let cin = features + IMAGE_SKIP_CHANNELS + i64::from(residual);
         SkyHead {
             convs: [
-                conv(&p / "sky0", features + IMAGE_SKIP_CHANNELS, c, 3, 1),
+                conv(&p / "sky0", cin, c, 3, 1),
                 conv(&p / "sky1", c, c, 3, 1),
-                conv(&p / "sky2", c, 1, 3, 1),
+                if residual {
+                    zero_conv(&p / SKY_RESIDUAL_OUT, c, 1, 3)
+                } else {
+                    conv(&p / "sky2", c, 1, 3, 1)
+                },
             ],
+            residual,
         }
     }
 
-    fn forward(&self, features: &Tensor, image: &Tensor) -> Tensor {
+    /// `sky_t`: the Oracle's sky logit of frame t, read (and added to) by a residual head;
+    /// `None` for a residual head reads as an Oracle sure of no sky anywhere.
+    fn forward(&self, features: &Tensor, image: &Tensor, sky_t: Option<&Tensor>) -> Tensor {
         let image = image_like(image, features);
-        let x = Tensor::cat(&[features.detach(), image], 1);
+        let mut parts = vec![features.detach(), image];
+        let prior = self.residual.then(|| match sky_t {
+            Some(s) => s.detach().to_kind(features.kind()),
+            None => features.narrow(1, 0, 1).full_like(SKY_DISPARITY_LOGIT),
+        });
+        parts.extend(prior.iter().map(|p| p.shallow_clone()));
+        let x = Tensor::cat(&parts, 1);
         let x = self.convs[0].forward(&x).elu();
         let x = self.convs[1].forward(&x).elu();
-        self.convs[2].forward(&x)
+        let out = self.convs[2].forward(&x);
+        match prior {
+            Some(p) => p + out,
+            None => out,
+        }
     }
 }
 
@@ -185,17 +209,19 @@ impl DepthDecoder {
     /// `image_skip`: the last stage also sees the (normalised) image, see
     /// [`ModelConfig::decoder_image_skip`].
     pub fn new(p: nn::Path, enc: &[i64], dec: &[i64], image_skip: bool) -> Self {
-        Self::with_sky(p, enc, dec, image_skip, None)
+        Self::with_sky(p, enc, dec, image_skip, None, false)
     }
 
     /// [`DepthDecoder::new`], with a sky head if `sky` holds its threshold
-    /// ([`ModelConfig::sky_head`], [`ModelConfig::sky_threshold`]).
+    /// ([`ModelConfig::sky_head`], [`ModelConfig::sky_threshold`]), residual with
+    /// `sky_residual` ([`ModelConfig::sky_residual`]).
     pub fn with_sky(
         p: nn::Path,
         enc: &[i64],
         dec: &[i64],
         image_skip: bool,
         sky: Option<f64>,
+        sky_residual: bool,
     ) -> Self {
         let n = enc.len();
         let mut up = Vec::new();
@@ -215,7 +241,7 @@ impl DepthDecoder {
             fuse,
             out: conv(&p / "disp", dec[0], 1, 3, 1),
             image_skip,
-            sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0])),
+            sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0], sky_residual)),
             sky_threshold: sky.unwrap_or(0.0),
         }
     }
@@ -228,15 +254,22 @@ impl DepthDecoder {
     /// Disparity logit from the encoder's features and `image`, the normalised image at
     /// full resolution (B x 3 x H x W; read only with `image_skip`).
     pub fn forward(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
-        self.forward_parts(feats, image, false).0
+        self.forward_parts(feats, image, None).0
+    }
+
+    /// Whether the sky head corrects the Oracle's sky of frame t ([`ModelConfig::sky_residual`]).
+    pub fn sky_residual(&self) -> bool {
+        self.sky.as_ref().is_some_and(|h| h.residual)
     }
 
     /// The disparity logit and, with `sky` and a sky head, the sky logit (B x 1 x H x W).
+    /// `sky` holds what a residual head corrects: the Oracle's sky logit of frame t (`None`
+    /// inside for a plain head).
     pub fn forward_parts(
         &self,
         feats: &[Tensor],
         image: &Tensor,
-        sky: bool,
+        sky: Option<Option<&Tensor>>,
     ) -> (Tensor, Option<Tensor>) {
         let n = feats.len();
         let mut x = feats[n - 1].shallow_clone();
@@ -252,14 +285,14 @@ impl DepthDecoder {
         let sky = self
             .sky
             .as_ref()
-            .filter(|_| sky)
-            .map(|h| h.forward(&x, image));
+            .zip(sky)
+            .map(|(h, sky_t)| h.forward(&x, image, sky_t));
         (self.out.forward(&x), sky)
     }
 
     /// The published disparity logit ([`sky_to_far`] of the sky head, when there is one).
     pub fn forward_published(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
-        let (logit, sky) = self.forward_parts(feats, image, true);
+        let (logit, sky) = self.forward_parts(feats, image, Some(None));
         sky_to_far(&logit, sky.as_ref(), self.sky_threshold)
     }
 }
@@ -343,6 +376,7 @@ impl Oracle {
                 &cfg.decoder_channels,
                 cfg.decoder_image_skip,
                 cfg.sky_head.then_some(cfg.sky_threshold),
+                false,
             ),
         }
     }
@@ -357,7 +391,7 @@ impl Oracle {
     pub fn forward_parts(&self, image: &Tensor) -> (Tensor, Option<Tensor>) {
         let image = normalise(image);
         self.decoder
-            .forward_parts(&self.encoder.forward(&image), &image, true)
+            .forward_parts(&self.encoder.forward(&image), &image, Some(None))
     }
 }
 
@@ -739,6 +773,7 @@ impl DeFNet {
                 &cfg.decoder_channels,
                 cfg.decoder_image_skip,
                 cfg.sky_head.then_some(cfg.sky_threshold),
+                cfg.sky_residual,
             ),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",
@@ -758,17 +793,21 @@ impl DeFNet {
     }
 
     /// Forecast from the window's RGB features and flow features (oldest first); `image_t`
-    /// is frame t's normalised image (read only with [`ModelConfig::decoder_image_skip`]).
+    /// is frame t's normalised image (read with [`ModelConfig::decoder_image_skip`] and by
+    /// the sky head), `sky_t` the Oracle's sky logit of frame t (read by a residual sky head,
+    /// [`ModelConfig::sky_residual`]).
     pub fn forward(
         &self,
         rgb: &[Vec<Tensor>],
         flow: &[Vec<Tensor>],
-        image_t: &Tensor,
+        (image_t, sky_t): (&Tensor, Option<&Tensor>),
         height: i64,
         width: i64,
     ) -> DeFNetOutput {
         let feats = self.rgb_forecaster.forward(rgb);
-        let (logit, sky) = self.depth_decoder.forward_parts(&feats, image_t, true);
+        let (logit, sky) = self
+            .depth_decoder
+            .forward_parts(&feats, image_t, Some(sky_t));
         if !self.use_flow {
             let s = logit.size();
             return DeFNetOutput {
@@ -856,5 +895,48 @@ mod tests {
             head == 6 && depth > 10,
             "{head} head, {depth} other variables"
         );
+    }
+
+    #[test]
+    fn a_residual_sky_head_starts_as_frame_ts_sky_and_reads_it() {
+        tch::manual_seed(2);
+        let cfg = ModelConfig {
+            sky_head: true,
+            sky_residual: true,
+            ..ModelConfig::tiny(5)
+        };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let encoder = RgbEncoder::new(&vs.root() / "e", &cfg);
+        let decoder = DepthDecoder::with_sky(
+            vs.root() / "d",
+            &cfg.rgb_channels,
+            &cfg.decoder_channels,
+            false,
+            Some(0.0),
+            true,
+        );
+        assert!(decoder.sky_residual());
+        let image = normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu)));
+        let feats = encoder.forward(&image);
+        let sky_t = Tensor::randn([1, 1, 64, 128], (Kind::Float, tch::Device::Cpu)) * 5.0;
+        let sky_of = |s: &Tensor| decoder.forward_parts(&feats, &image, Some(Some(s))).1;
+        let start = sky_of(&sky_t).expect("a sky head");
+        assert_eq!((&start - &sky_t).abs().max().double_value(&[]), 0.0);
+        // A trained correction depends on the sky it corrects.
+        tch::no_grad(|| {
+            for (name, mut v) in vs.variables() {
+                if name.contains(SKY_RESIDUAL_OUT) {
+                    let _ = v.fill_(0.01);
+                }
+            }
+        });
+        let correction = |s: &Tensor| sky_of(s).expect("a sky head") - s;
+        let moved = correction(&sky_t).abs().max().double_value(&[]);
+        assert!(moved > 1e-3, "the correction stayed at zero ({moved})");
+        let read = (correction(&sky_t) - correction(&(&sky_t + 3.0)))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(read > 1e-4, "the correction ignores frame t's sky ({read})");
     }
 }

@@ -208,7 +208,8 @@ pub struct TrainOptions {
     /// cross-entropy of the head's logit against self-supervised labels: sky where
     /// [`TrainOptions::sky_prior`] would push (its label, with the same thresholds), surface
     /// below the horizon of a level camera and wherever the input flow shows more than
-    /// [`SKY_SURFACE_PARALLAX_PX`] of parallax (finite depth, or an object that moves).
+    /// [`TrainOptions::sky_surface_parallax_px`] of parallax (finite depth, or an object that
+    /// moves).
     /// The rest is unlabelled. The head reads detached features, so the depth's own
     /// training is the same with it or without. 0: off (files from before it).
     #[serde(default)]
@@ -217,6 +218,17 @@ pub struct TrainOptions {
     /// e.g. to give a trained set a sky head without changing its depth.
     #[serde(default)]
     pub sky_head_only: bool,
+    /// Parallax (pixels, between the target and its next frame, from the input flow) above
+    /// which [`TrainOptions::sky_head`] labels a pixel as a surface. Between it and
+    /// [`TrainOptions::sky_max_parallax_px`] a pixel is unlabelled, so the input flow's error
+    /// (or a surface just short of infinity) labels neither.
+    #[serde(default = "default_sky_surface_parallax_px")]
+    pub sky_surface_parallax_px: f64,
+    /// Forecast stage, with [`TrainOptions::sky_head`]: the forecaster's sky head corrects
+    /// the Oracle's sky of frame t ([`ModelConfig::sky_residual`]) instead of inheriting the
+    /// Oracle's head.
+    #[serde(default)]
+    pub sky_residual: bool,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
@@ -245,10 +257,12 @@ fn default_sky_max_parallax_px() -> f64 {
 /// metres: a camera standing still sees everything match itself unwarped.
 pub const SKY_MIN_TRAVEL_M: f64 = 1.0;
 
-/// Parallax (pixels, between the target and its next frame, from the input flow) above which
-/// [`TrainOptions::sky_head`] labels a pixel as a surface: ten times the sky's threshold, so
-/// that the input flow's error (or a surface just short of infinity) labels neither.
-pub const SKY_SURFACE_PARALLAX_PX: f64 = 0.5;
+/// Default of [`TrainOptions::sky_surface_parallax_px`], pixels: ten times the sky's.
+pub const DEFAULT_SKY_SURFACE_PARALLAX_PX: f64 = 0.5;
+
+fn default_sky_surface_parallax_px() -> f64 {
+    DEFAULT_SKY_SURFACE_PARALLAX_PX
+}
 
 /// Default of [`TrainOptions::flow_consistency`].
 pub const DEFAULT_FLOW_CONSISTENCY: f64 = 0.1;
@@ -321,6 +335,8 @@ impl TrainOptions {
             sky_max_parallax_px: DEFAULT_SKY_MAX_PARALLAX_PX,
             sky_head: 0.0,
             sky_head_only: false,
+            sky_surface_parallax_px: DEFAULT_SKY_SURFACE_PARALLAX_PX,
+            sky_residual: false,
             resume: false,
         }
     }
@@ -558,7 +574,7 @@ fn view_synthesis_loss(
             // Below the horizon nothing is sky (a level camera on a flat road); a pixel whose
             // flow is not that of infinity is at finite depth or moves: not sky either.
             let below: Tensor = 1.0 - above_horizon(&k, h, w, -SKY_MARGIN_PX);
-            let moves = shown.gt(SKY_SURFACE_PARALLAX_PX).to_kind(Kind::Float);
+            let moves = shown.gt(opt.sky_surface_parallax_px).to_kind(Kind::Float);
             let surface = below.maximum(&moves);
             let bce = sky_bce(sky, &label, &surface);
             sky_err = bce.double_value(&[]);
@@ -778,6 +794,7 @@ pub fn train(
         Stage::Forecast { k, oracle } => {
             let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
             cfg.horizon = *k;
+            cfg.sky_residual = opt.sky_residual;
             (vs, o, cfg)
         }
     };
@@ -822,6 +839,10 @@ pub fn train(
     anyhow::ensure!(
         opt.stage == Stage::Oracle || !cfg.sky_head || opt.sky_head > 0.0,
         "the Oracle has a sky head: its forecasters must train theirs (sky_head > 0)"
+    );
+    anyhow::ensure!(
+        !opt.sky_residual || (opt.stage != Stage::Oracle && opt.sky_head > 0.0),
+        "sky_residual: a forecaster's sky head, trained with sky_head, corrects the Oracle's"
     );
     anyhow::ensure!(
         !opt.sky_head_only || opt.sky_head > 0.0,
@@ -993,7 +1014,25 @@ pub fn train(
                         net.encode_flow(&noisy_flow(&f, opt.flow_noise))
                     })
                     .collect();
-                let out = net.forward(&rgb, &flow, &images[cfg.window - 1], cfg.height, cfg.width);
+                let image_t = &images[cfg.window - 1];
+                let sky_t = cfg
+                    .sky_residual
+                    .then(|| {
+                        tch::no_grad(|| {
+                            oracle
+                                .decoder
+                                .forward_parts(&rgb[cfg.window - 1], image_t, Some(None))
+                                .1
+                        })
+                    })
+                    .flatten();
+                let out = net.forward(
+                    &rgb,
+                    &flow,
+                    (image_t, sky_t.as_ref()),
+                    cfg.height,
+                    cfg.width,
+                );
                 let b: Vec<(usize, usize, [usize; 2])> =
                     batch.iter().map(|(s, t, src)| (*s, t + k, *src)).collect();
                 let (mut loss, terms) = view_synthesis_loss(
