@@ -694,7 +694,10 @@ pub fn evaluate(
         .iter()
         .find(|n| n.net.depth_decoder.sky_residual() && !cfg.sky_head)
     {
-        anyhow::bail!("{} corrects the Oracle's sky, but the oracle has no sky head", n.name);
+        anyhow::bail!(
+            "{} corrects the Oracle's sky, but the oracle has no sky head",
+            n.name
+        );
     }
     let bags = dataset_bags(data, split)?;
     anyhow::ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
@@ -725,7 +728,8 @@ pub fn evaluate(
                 .zip(&normalised)
                 .map(|(f, i)| {
                     let (logit, sky) = oracle.decoder.forward_parts(f, i, Some(None));
-                    let published = sky_to_far(&logit, sky.as_ref(), oracle.decoder.sky_threshold());
+                    let published =
+                        sky_to_far(&logit, sky.as_ref(), oracle.decoder.sky_threshold());
                     (
                         logit_to_depth(&published, cfg.min_depth, cfg.max_depth),
                         sky,
@@ -828,8 +832,13 @@ pub fn evaluate(
                             .iter()
                             .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
                             .collect();
-                        let out =
-                            net.net.forward(&rgb, &fl, (&normalised[t], oracle_sky[t].as_ref()), h, w);
+                        let out = net.net.forward(
+                            &rgb,
+                            &fl,
+                            (&normalised[t], oracle_sky[t].as_ref()),
+                            h,
+                            w,
+                        );
                         let depth =
                             logit_to_depth(&out.published_logit(), cfg.min_depth, cfg.max_depth);
                         let label = if net.name == crate::weights::forecaster_name(k) {

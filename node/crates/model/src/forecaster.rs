@@ -216,7 +216,9 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                let out = head.net.forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w);
+                let out = head
+                    .net
+                    .forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w);
                 let depth = logit_to_depth(
                     &out.published_logit().to_kind(Kind::Float),
                     self.config.min_depth,

@@ -289,12 +289,6 @@ impl DepthDecoder {
             .map(|(h, sky_t)| h.forward(&x, image, sky_t));
         (self.out.forward(&x), sky)
     }
-
-    /// The published disparity logit ([`sky_to_far`] of the sky head, when there is one).
-    pub fn forward_published(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
-        let (logit, sky) = self.forward_parts(feats, image, Some(None));
-        sky_to_far(&logit, sky.as_ref(), self.sky_threshold)
-    }
 }
 
 /// Disparity logit -> depth in metres (monodepth2's mapping of a sigmoid to [min, max] depth).
@@ -916,7 +910,10 @@ mod tests {
             true,
         );
         assert!(decoder.sky_residual());
-        let image = normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu)));
+        let image = normalise(&Tensor::rand(
+            [1, 3, 64, 128],
+            (Kind::Float, tch::Device::Cpu),
+        ));
         let feats = encoder.forward(&image);
         let sky_t = Tensor::randn([1, 1, 64, 128], (Kind::Float, tch::Device::Cpu)) * 5.0;
         let sky_of = |s: &Tensor| decoder.forward_parts(&feats, &image, Some(Some(s))).1;
