@@ -992,7 +992,14 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
         tail(&log),
         tail(&probe_log)
     );
-    assert_eq!(probed.1.lines().count(), 5, "{}", probed.1);
+    assert_eq!(
+        probed.1.lines().count(),
+        5,
+        "{}\nnode log:\n{}\nprobe log:\n{}",
+        probed.1,
+        tail(&log),
+        tail(&probe_log)
+    );
     let stranger = stranger.wait_with_output().unwrap();
     assert_eq!(
         String::from_utf8_lossy(&stranger.stdout).lines().count(),

@@ -167,12 +167,15 @@ async fn probe_dds(
     let qos = dds::qos(p.qos.output, p.qos.depth);
     let t = dds::topic::<DepthForecast>(&node, &p.topics.forecast(k), &qos)?;
     let sub: ros2_client::Subscription<DepthForecast> = node
-        .create_subscription(&t, Some(qos))
+        .create_subscription(&t, Some(qos.clone()))
         .map_err(|e| anyhow!("subscribing: {e:?}"))?;
-    let in_qos = dds::qos(p.qos.input, p.qos.depth);
-    let ti = dds::topic::<CameraInfo>(&node, &p.topics.camera_info, &in_qos)?;
+    // The forecast's own camera_info, which the node publishes beside every forecast: the
+    // probe then needs nothing but the node (the input camera_info is volatile and best
+    // effort, and a probe that joins late, or whose secure handshake with the camera's
+    // participant is slow, may never see one).
+    let ti = dds::topic::<CameraInfo>(&node, &p.topics.depth_camera_info(k), &qos)?;
     let info_sub: ros2_client::Subscription<CameraInfo> = node
-        .create_subscription(&ti, Some(in_qos))
+        .create_subscription(&ti, Some(qos))
         .map_err(|e| anyhow!("subscribing: {e:?}"))?;
     dds::spin(&mut node)?;
     let mut forecasts = std::pin::pin!(sub.async_stream());
