@@ -1,6 +1,7 @@
 //! The command line's bag tools against independent readers: `defnet bag info` (against
 //! rosbags' counts), `defnet synth` (the bundled sample is what its command regenerates),
-//! `defnet flow` (against the exact flow and Python's cv2) and `defnet bag contact-sheet`.
+//! `defnet flow` (against the exact flow and Python's cv2) and `defnet bag contact-sheet`;
+//! and `defnet weights` on a copy of the shipped set.
 
 mod common;
 
@@ -265,4 +266,76 @@ fn synth_and_contact_sheet_commands() {
     );
     let sheet = image::open(&png).unwrap();
     assert_eq!((sheet.width(), sheet.height()), (64 * 3, 32 * 3));
+}
+
+#[test]
+fn weights_show_and_set_sky_threshold() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = common::repo().join("models");
+    for name in ["oracle", "defnet_k5", "defnet_k10"] {
+        for ext in ["safetensors", "json"] {
+            let f = format!("{name}.{ext}");
+            std::fs::copy(models.join(&f), dir.path().join(&f)).unwrap();
+        }
+    }
+    let show = |d: Option<&Path>| {
+        let mut c = defnet();
+        c.args(["weights", "show"]);
+        if let Some(d) = d {
+            c.arg(d);
+        }
+        String::from_utf8(run_ok(&mut c).stdout).unwrap()
+    };
+    let builtin = show(None);
+    assert!(
+        builtin.contains("| defnet_k5 | 5 | 128x64 | residual | 3 |"),
+        "{builtin}"
+    );
+    assert!(
+        builtin.contains("| oracle | 0 | 128x64 | yes | 2.5 |"),
+        "{builtin}"
+    );
+    run_ok(
+        defnet()
+            .args(["weights", "set-sky-threshold"])
+            .arg(dir.path())
+            .args(["1.5", "defnet_k5=3.25"]),
+    );
+    let after = show(Some(dir.path()));
+    for row in [
+        "| oracle | 0 | 128x64 | yes | 1.5 |",
+        "| defnet_k5 | 5 | 128x64 | residual | 3.25 |",
+        "| defnet_k10 | 10 | 128x64 | residual | 1.5 |",
+    ] {
+        assert!(after.contains(row), "{row} in {after}");
+    }
+    // A name the set lacks is refused before anything is written.
+    let before: Vec<Vec<u8>> = ["oracle", "defnet_k5", "defnet_k10"]
+        .iter()
+        .map(|n| std::fs::read(dir.path().join(format!("{n}.json"))).unwrap())
+        .collect();
+    let out = defnet()
+        .args(["weights", "set-sky-threshold"])
+        .arg(dir.path())
+        .args(["oracle=9", "defnet_k7=1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no network defnet_k7"), "{err}");
+    for (n, b) in ["oracle", "defnet_k5", "defnet_k10"].iter().zip(&before) {
+        assert_eq!(
+            &std::fs::read(dir.path().join(format!("{n}.json"))).unwrap(),
+            b,
+            "{n}"
+        );
+    }
+    let out = defnet()
+        .args(["weights", "set-sky-threshold"])
+        .arg(dir.path())
+        .arg("oracle=x")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("[NAME=]LOGIT"));
 }

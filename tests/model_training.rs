@@ -247,6 +247,11 @@ fn shipped_weights_beat_copy_last_on_the_bundled_drive() {
     );
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // The table says which sky thresholds it was made with: the files' own.
+    assert_eq!(
+        doc["sky_thresholds"],
+        serde_json::json!({"oracle": 2.5, "defnet_k5": 3.0, "defnet_k10": 4.0})
+    );
     for scale in ["metric", "median"] {
         for k in ["k5", "k10"] {
             let get = |m: &str| doc["table"][scale][k][m]["abs_rel"].as_f64().unwrap();

@@ -35,6 +35,11 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate forecasts on the test split: the paper's metrics against the baselines.
     Eval(EvalArgs),
+    /// Inspect a weight set, and set the sky thresholds chosen with `eval --sky-threshold`.
+    Weights {
+        #[command(subcommand)]
+        command: WeightsCommand,
+    },
     /// Plot a training log (NAME.log.jsonl) as a loss-curve PNG.
     PlotLoss {
         log: PathBuf,
@@ -455,6 +460,13 @@ struct EvalArgs {
     /// node's `flow.*` defaults).
     #[arg(long, value_enum, default_value = "topic")]
     flow: defnet_flow::FlowSource,
+    /// Evaluate with this sky threshold instead of the one in the network's file: the sky
+    /// logit above which the published depth is +inf. `NAME=LOGIT` for one network
+    /// (`oracle`, `defnet_k5`...), `LOGIT` for every network with a sky head; repeatable, a
+    /// later one wins. Choose on `--split val`, then write it with `defnet weights
+    /// set-sky-threshold`.
+    #[arg(long, value_name = "[NAME=]LOGIT")]
+    sky_threshold: Vec<defnet_model::weights::SkyThreshold>,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -468,6 +480,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.camera_height,
         &args.split,
         args.flow,
+        &args.sky_threshold,
     )?;
     println!(
         "{} {} forecasts from {}",
@@ -475,6 +488,14 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.split,
         args.data.display()
     );
+    if !ev.sky_thresholds.is_empty() {
+        let t: Vec<String> = ev
+            .sky_thresholds
+            .iter()
+            .map(|(n, t)| format!("{n} {t}"))
+            .collect();
+        println!("sky thresholds (logit): {}", t.join(", "));
+    }
     print!("{}", ev.markdown());
     if let Some(p) = defnet_model::eval::pose_check(&args.data, &args.split, &weights.oracle())? {
         println!(
@@ -742,6 +763,82 @@ enum BagCommand {
     },
 }
 
+#[derive(Subcommand)]
+enum WeightsCommand {
+    /// List the networks of a set: horizon, size, sky head and threshold, training steps.
+    Show {
+        /// A folder of NAME.safetensors + NAME.json (default: the built-in weights).
+        dir: Option<PathBuf>,
+    },
+    /// Write sky thresholds into a folder's NAME.json files (the weights stay as they are).
+    SetSkyThreshold {
+        /// A folder of NAME.safetensors + NAME.json (the built-in set is compiled in: copy
+        /// `models/` first).
+        dir: PathBuf,
+        /// `NAME=LOGIT` for one network, `LOGIT` for every network with a sky head.
+        #[arg(required = true, value_name = "[NAME=]LOGIT")]
+        thresholds: Vec<defnet_model::weights::SkyThreshold>,
+    },
+}
+
+fn weights(command: WeightsCommand) -> Result<()> {
+    use defnet_model::weights::{resolve_sky_thresholds, write_sky_threshold, WeightSet};
+    let networks = |set: &WeightSet| -> Result<Vec<_>> {
+        let mut files = vec![set.oracle()];
+        files.extend(set.forecasters()?);
+        files
+            .into_iter()
+            .map(|f| Ok((f.checkpoint()?, f.name)))
+            .collect()
+    };
+    match command {
+        WeightsCommand::Show { dir } => {
+            let set = dir.map_or(WeightSet::Builtin, WeightSet::Folder);
+            println!("{set}:");
+            println!("| network | horizon | size | sky head | sky threshold | steps | minutes |");
+            println!("|---|---|---|---|---|---|---|");
+            for (c, name) in networks(&set)? {
+                let k = if name == defnet_model::weights::ORACLE {
+                    "0".to_string()
+                } else {
+                    c.config.horizon.to_string()
+                };
+                let sky = match (c.config.sky_head, c.config.sky_residual) {
+                    (false, _) => "no",
+                    (true, false) => "yes",
+                    (true, true) => "residual",
+                };
+                let threshold = if c.config.sky_head {
+                    c.config.sky_threshold.to_string()
+                } else {
+                    "-".to_string()
+                };
+                println!(
+                    "| {name} | {k} | {}x{} | {sky} | {threshold} | {} | {:.1} |",
+                    c.config.width,
+                    c.config.height,
+                    c.step,
+                    c.seconds / 60.0
+                );
+            }
+        }
+        WeightsCommand::SetSkyThreshold { dir, thresholds } => {
+            let set = WeightSet::Folder(dir.clone());
+            let nets = networks(&set)?;
+            let with: Vec<(&str, bool)> = nets
+                .iter()
+                .map(|(c, n)| (n.as_str(), c.config.sky_head))
+                .collect();
+            // Every threshold is checked before any file is written.
+            for (name, logit) in resolve_sky_thresholds(&with, &thresholds)? {
+                write_sky_threshold(&dir, &name, logit)?;
+                println!("{name}: sky threshold {logit}");
+            }
+        }
+    }
+    Ok(())
+}
+
 #[derive(Args)]
 struct SynthArgs {
     /// Output: the bag folder (one sequence) or the dataset folder (several).
@@ -881,6 +978,7 @@ fn main() -> Result<()> {
         Command::Synth(args) => synth(args)?,
         Command::Train(args) => train(args)?,
         Command::Eval(args) => eval(args)?,
+        Command::Weights { command } => weights(command)?,
         Command::Node(args) => node(args)?,
         Command::Probe(args) => probe(args)?,
         Command::Flow(args) => flow(args)?,

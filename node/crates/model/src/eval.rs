@@ -10,7 +10,7 @@ use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, sky_to_far, 
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
 use super::train::{load_checkpoint, load_oracle, PoseSource};
-use crate::weights::WeightFile;
+use crate::weights::{resolve_sky_thresholds, SkyThreshold, WeightFile};
 use anyhow::Result;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -270,6 +270,36 @@ pub struct LoadedForecaster {
     _vs: nn::VarStore,
 }
 
+/// Applies `overrides` ([`resolve_sky_thresholds`]) to the Oracle (named `oracle_name`) and
+/// the forecasters; returns the threshold each network with a sky head now has.
+fn set_sky_thresholds(
+    oracle_name: &str,
+    oracle: &mut Oracle,
+    nets: &mut [LoadedForecaster],
+    overrides: &[SkyThreshold],
+) -> Result<BTreeMap<String, f64>> {
+    let mut networks = vec![(oracle_name, oracle.decoder.has_sky_head())];
+    networks.extend(
+        nets.iter()
+            .map(|n| (n.name.as_str(), n.net.depth_decoder.has_sky_head())),
+    );
+    let chosen = resolve_sky_thresholds(&networks, overrides)?;
+    let mut now = BTreeMap::new();
+    let decoders = std::iter::once((oracle_name.to_string(), &mut oracle.decoder)).chain(
+        nets.iter_mut()
+            .map(|n| (n.name.clone(), &mut n.net.depth_decoder)),
+    );
+    for (name, d) in decoders {
+        if let Some(&t) = chosen.get(&name) {
+            d.set_sky_threshold(t);
+        }
+        if d.has_sky_head() {
+            now.insert(name, d.sky_threshold());
+        }
+    }
+    Ok(now)
+}
+
 /// Loads `NAME.safetensors` + `NAME.json` of a DeFNet onto `device`.
 pub fn load_forecaster_on(
     file: impl Into<WeightFile>,
@@ -320,6 +350,8 @@ pub struct Evaluation {
     pub images: usize,
     /// Where the AbsRel comes from, per (horizon, method), metric scale (Oracle and DeFNet).
     pub breakdown: BTreeMap<(String, String), ErrorBreakdown>,
+    /// The sky threshold (logit) each network with a sky head was evaluated at, by name.
+    pub sky_thresholds: BTreeMap<String, f64>,
 }
 
 impl Evaluation {
@@ -347,7 +379,12 @@ impl Evaluation {
             .iter()
             .map(|((k, m), p)| (format!("{k}/{m}"), p))
             .collect();
-        serde_json::json!({ "table": self.table, "scenes": scenes, "planner": planner })
+        serde_json::json!({
+            "table": self.table,
+            "scenes": scenes,
+            "planner": planner,
+            "sky_thresholds": self.sky_thresholds,
+        })
     }
 }
 
@@ -682,14 +719,17 @@ pub fn evaluate(
     camera_height: f64,
     split: &str,
     flow: defnet_flow::FlowSource,
+    sky_thresholds: &[SkyThreshold],
 ) -> Result<Evaluation> {
-    let (_ovs, oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
+    let (_ovs, mut oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
     // Learned-pose models give depth up to scale: their metric rows use the camera height.
     let learned = load_checkpoint(oracle_path)?.options.pose_source == PoseSource::Learned;
-    let nets: Vec<LoadedForecaster> = forecasters
+    let mut nets: Vec<LoadedForecaster> = forecasters
         .iter()
         .map(|p| load_forecaster(p).map(|x| x.0))
         .collect::<Result<_>>()?;
+    let sky_thresholds =
+        set_sky_thresholds(&oracle_path.name, &mut oracle, &mut nets, sky_thresholds)?;
     if let Some(n) = nets
         .iter()
         .find(|n| n.net.depth_decoder.sky_residual() && !cfg.sky_head)
@@ -914,6 +954,7 @@ pub fn evaluate(
         planner,
         images,
         breakdown,
+        sky_thresholds,
     })
 }
 
@@ -1088,6 +1129,58 @@ pub fn markdown(table: &Table) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sky_threshold_overrides_reach_the_networks() {
+        let set = crate::weights::WeightSet::Builtin;
+        let (_vs, mut oracle, cfg) = load_oracle(set.oracle()).unwrap();
+        let mut nets: Vec<LoadedForecaster> = set
+            .forecasters()
+            .unwrap()
+            .iter()
+            .map(|f| load_forecaster(f).unwrap().0)
+            .collect();
+        let over: Vec<SkyThreshold> = ["-50", "defnet_k5=7"]
+            .iter()
+            .map(|s| s.parse().unwrap())
+            .collect();
+        let now = set_sky_thresholds("oracle", &mut oracle, &mut nets, &over).unwrap();
+        let want: BTreeMap<String, f64> =
+            [("defnet_k10", -50.0), ("defnet_k5", 7.0), ("oracle", -50.0)]
+                .into_iter()
+                .map(|(n, t)| (n.to_string(), t))
+                .collect();
+        assert_eq!(now, want);
+        assert_eq!(oracle.decoder.sky_threshold(), -50.0);
+        // What a forecast publishes follows the new threshold: at -50 all of it is +inf.
+        tch::manual_seed(3);
+        let (h, w) = (cfg.height, cfg.width);
+        let image = normalise(&Tensor::rand(
+            [1, 3, h, w],
+            (tch::Kind::Float, tch::Device::Cpu),
+        ));
+        let flow = Tensor::zeros([1, 2, h, w], (tch::Kind::Float, tch::Device::Cpu));
+        let k10 = nets.iter().find(|n| n.name == "defnet_k10").unwrap();
+        let out = tch::no_grad(|| {
+            let rgb = oracle.encoder.forward(&image);
+            let sky_t = oracle.decoder.forward_parts(&rgb, &image, Some(None)).1;
+            let window: Vec<Vec<Tensor>> = (0..cfg.window)
+                .map(|_| rgb.iter().map(Tensor::shallow_clone).collect())
+                .collect();
+            let flows: Vec<Vec<Tensor>> = (0..cfg.window)
+                .map(|_| k10.net.encode_flow(&flow))
+                .collect();
+            k10.net
+                .forward(&window, &flows, (&image, sky_t.as_ref()), h, w)
+        });
+        assert_eq!(out.sky_threshold, -50.0);
+        let depth = logit_to_depth(&out.published_logit(), cfg.min_depth, cfg.max_depth);
+        let far = depth.ge(cfg.far_depth).all().int64_value(&[]);
+        assert_eq!(far, 1, "every pixel beyond far_depth: published +inf");
+        // An override naming a network without a sky head, or none of the set, is refused.
+        let bad: Vec<SkyThreshold> = vec!["defnet_k3=1".parse().unwrap()];
+        assert!(set_sky_thresholds("oracle", &mut oracle, &mut nets, &bad).is_err());
+    }
 
     #[test]
     fn sky_published_as_a_surface_is_split_at_the_skyline() {

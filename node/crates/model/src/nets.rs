@@ -251,6 +251,17 @@ impl DepthDecoder {
         self.sky_threshold
     }
 
+    /// Whether there is a sky head (so a threshold that means something).
+    pub fn has_sky_head(&self) -> bool {
+        self.sky.is_some()
+    }
+
+    /// Publishes +inf above this sky logit instead of the file's
+    /// ([`ModelConfig::sky_threshold`]), e.g. to choose it on the val split.
+    pub fn set_sky_threshold(&mut self, logit: f64) {
+        self.sky_threshold = logit;
+    }
+
     /// Disparity logit from the encoder's features and `image`, the normalised image at
     /// full resolution (B x 3 x H x W; read only with `image_skip`).
     pub fn forward(&self, feats: &[Tensor], image: &Tensor) -> Tensor {

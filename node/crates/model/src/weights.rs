@@ -7,9 +7,9 @@
 //! optionally followed by an ablation suffix (`defnet_k5_noflow`).
 
 use crate::train::Checkpoint;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use std::borrow::Cow;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use tch::{nn, Tensor};
 
@@ -239,6 +239,91 @@ pub fn load_safetensors(vs: &mut nn::VarStore, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// A sky threshold ([`crate::config::ModelConfig::sky_threshold`], a logit: the published depth
+/// is +inf above it) for the network `name` of a set, or for each of its networks that has
+/// a sky head (`name: None`). Written `NAME=LOGIT` (`defnet_k5=3`) or `LOGIT`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkyThreshold {
+    pub name: Option<String>,
+    pub logit: f64,
+}
+
+impl std::str::FromStr for SkyThreshold {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, value) = match s.split_once('=') {
+            Some((n, v)) => (Some(n.trim()), v),
+            None => (None, s),
+        };
+        let bad = || format!("{s:?}: expected [NAME=]LOGIT, e.g. defnet_k5=3 or 2.5");
+        if name == Some("") {
+            return Err(bad());
+        }
+        let logit: f64 = value.trim().parse().map_err(|_| bad())?;
+        if !logit.is_finite() {
+            return Err(format!("{s:?}: the threshold must be a finite logit"));
+        }
+        Ok(SkyThreshold {
+            name: name.map(str::to_string),
+            logit,
+        })
+    }
+}
+
+/// The threshold each network gets from `thresholds` (in order, a later one wins), given
+/// the set's networks as (name, has a sky head). Refuses a name the set does not have, a
+/// named network without a sky head, and an unnamed threshold when none has one: a
+/// threshold that would silently change nothing.
+pub fn resolve_sky_thresholds(
+    networks: &[(&str, bool)],
+    thresholds: &[SkyThreshold],
+) -> Result<BTreeMap<String, f64>> {
+    let mut out = BTreeMap::new();
+    for t in thresholds {
+        match &t.name {
+            Some(name) => {
+                let Some(&(_, sky)) = networks.iter().find(|(n, _)| n == name) else {
+                    let have: Vec<&str> = networks.iter().map(|(n, _)| *n).collect();
+                    bail!("no network {name} in the set (it has {})", have.join(", "));
+                };
+                ensure!(
+                    sky,
+                    "{name} has no sky head: a sky threshold means nothing to it"
+                );
+                out.insert(name.clone(), t.logit);
+            }
+            None => {
+                let with: Vec<&str> = networks
+                    .iter()
+                    .filter(|(_, sky)| *sky)
+                    .map(|(n, _)| *n)
+                    .collect();
+                ensure!(!with.is_empty(), "no network of the set has a sky head");
+                for n in with {
+                    out.insert(n.to_string(), t.logit);
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Writes `logit` as the sky threshold into `dir/NAME.json` (the weights stay as they are;
+/// the file is replaced whole, so a failed write leaves the old one).
+pub fn write_sky_threshold(dir: &Path, name: &str, logit: f64) -> Result<()> {
+    let file = WeightSet::Folder(dir.to_path_buf()).file(name);
+    let mut c = file.checkpoint()?;
+    ensure!(c.config.sky_head, "{file} has no sky head");
+    c.config.sky_threshold = logit;
+    let path = dir.join(format!("{name}.{CONFIG_EXT}"));
+    let tmp = dir.join(format!(".{name}.{CONFIG_EXT}.tmp"));
+    std::fs::write(&tmp, serde_json::to_string_pretty(&c)?)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("replacing {}", path.display()))?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -295,5 +380,75 @@ mod tests {
         let _oc = crate::nets::Oracle::new(&c.root(), &cfg);
         let err = load_safetensors(&mut c, b"not a file").unwrap_err();
         assert!(format!("{err:#}").contains("safetensors"), "{err:#}");
+    }
+
+    #[test]
+    fn sky_thresholds_parse_and_resolve() {
+        let t = |s: &str| s.parse::<SkyThreshold>();
+        assert_eq!(
+            t("defnet_k5=3").unwrap(),
+            SkyThreshold {
+                name: Some("defnet_k5".into()),
+                logit: 3.0
+            }
+        );
+        assert_eq!(t(" -1.5 ").unwrap().name, None);
+        for bad in ["", "=3", "k5=", "x", "oracle=inf", "nan"] {
+            assert!(t(bad).is_err(), "{bad}");
+        }
+        let set = [("oracle", true), ("defnet_k5", true), ("defnet_k10", false)];
+        let r =
+            resolve_sky_thresholds(&set, &[t("2").unwrap(), t("defnet_k5=3").unwrap()]).unwrap();
+        assert_eq!(
+            r.into_iter().collect::<Vec<_>>(),
+            [("defnet_k5".to_string(), 3.0), ("oracle".to_string(), 2.0)]
+        );
+        let err = |x: &str, set: &[(&str, bool)]| {
+            format!(
+                "{:#}",
+                resolve_sky_thresholds(set, &[t(x).unwrap()]).unwrap_err()
+            )
+        };
+        assert!(err("defnet_k10=1", &set).contains("no sky head"));
+        assert!(err("defnet_k7=1", &set).contains("no network defnet_k7"));
+        assert!(err("1", &[("oracle", false)]).contains("no network of the set"));
+    }
+
+    #[test]
+    fn a_sky_threshold_written_changes_only_that_field() {
+        let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../models");
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["defnet_k5.json", "defnet_k5.safetensors", "w8/oracle.json"] {
+            let to = dir.path().join(f.replace("w8/", "w8_"));
+            std::fs::copy(models.join(f), to).unwrap();
+        }
+        let before: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(models.join("defnet_k5.json")).unwrap()).unwrap();
+        write_sky_threshold(dir.path(), "defnet_k5", -1.25).unwrap();
+        let after: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("defnet_k5.json")).unwrap())
+                .unwrap();
+        let mut expected = before.clone();
+        expected["config"]["sky_threshold"] = serde_json::json!(-1.25);
+        assert_ne!(before, after);
+        assert_eq!(after, expected);
+        let set = WeightSet::Folder(dir.path().to_path_buf());
+        assert_eq!(
+            set.file("defnet_k5")
+                .checkpoint()
+                .unwrap()
+                .config
+                .sky_threshold,
+            -1.25
+        );
+        // W8's Oracle has no sky head: refused, and its file is left as it was.
+        let w8 = std::fs::read(dir.path().join("w8_oracle.json")).unwrap();
+        let e = write_sky_threshold(dir.path(), "w8_oracle", 1.0).unwrap_err();
+        assert!(format!("{e:#}").contains("no sky head"), "{e:#}");
+        assert_eq!(
+            std::fs::read(dir.path().join("w8_oracle.json")).unwrap(),
+            w8
+        );
+        assert!(write_sky_threshold(dir.path(), "nope", 1.0).is_err());
     }
 }
