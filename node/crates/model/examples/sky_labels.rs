@@ -1,66 +1,92 @@
-//! Temporary: how well the sky head's parallax labels separate true sky from surfaces, with
-//! the renderer's flow and with DIS.
+//! How well the sky head's parallax test tells true sky from surfaces, with the bags' exact
+//! flow and with the built-in DIS flow (README: "Sky heads and estimated flow").
+//!
+//! `cargo run --release --example sky_labels -- DATA [SPLIT] [SCENES] [MIN_TRAVEL_M]`
+//!
+//! For every frame pair (t, t+1) whose camera moved at least MIN_TRAVEL_M, and every pixel
+//! more than [`SKY_MARGIN_PX`] above the horizon, the parallax of the input flow against the
+//! flow of infinity under the /tf motion (what `--sky-parallax-px` and
+//! `--sky-surface-parallax-px` threshold), split by the ground truth: sky (+inf) and
+//! surfaces nearer than 80 m. Prints, per threshold, the share of each under it.
+
+use anyhow::{ensure, Context, Result};
 use defnet_model::config::ModelConfig;
 use defnet_model::data::{dataset_bags, load_sequence_with, relative_pose, DepthLabels};
 use defnet_model::geometry::{above_horizon, parallax};
-use std::path::Path;
+use defnet_model::train::SKY_MARGIN_PX;
+use std::path::PathBuf;
 use tch::{Kind, Tensor};
-fn main() -> anyhow::Result<()> {
-    let split = std::env::args().nth(1).unwrap_or("val".into());
-    let n: usize = std::env::args()
-        .nth(2)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(4);
+
+/// Parallax thresholds, pixels between neighbouring frames.
+const THRESHOLDS_PX: [f64; 8] = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0];
+/// True depth under which a pixel counts as a surface, metres (as the planner's view).
+const SURFACE_M: f64 = 80.0;
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: sky_labels DATA [SPLIT (val)] [SCENES (16)] [MIN_TRAVEL_M (0.4)]";
+    let data = PathBuf::from(args.first().context(usage)?);
+    let split = args.get(1).map_or("val", String::as_str);
+    let scenes: usize = args.get(2).map_or(Ok(16), |s| s.parse()).context(usage)?;
+    let min_travel: f64 = args.get(3).map_or(Ok(0.4), |s| s.parse()).context(usage)?;
     let cfg = ModelConfig::tiny(5);
-    let min_travel: f64 = std::env::args()
-        .nth(3)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0.0);
-    let th = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0];
+    let bags = dataset_bags(&data, split)?;
+    ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
     for (name, dis) in [
         ("exact", None),
-        ("DIS", Some(defnet_flow::DisOptions::NODE)),
+        ("DIS (node defaults)", Some(defnet_flow::DisOptions::NODE)),
     ] {
-        // per threshold: sky pixels below, surfaces-above-horizon below
-        let mut sky_below = vec![0f64; th.len()];
-        let mut surf_below = vec![0f64; th.len()];
-        let (mut nsky, mut nsurf) = (0f64, 0f64);
-        for bag in dataset_bags(Path::new("/tmp/data"), &split)?.iter().take(n) {
+        let mut sky_under = [0f64; THRESHOLDS_PX.len()];
+        let mut surface_under = [0f64; THRESHOLDS_PX.len()];
+        let (mut sky_px, mut surface_px, mut pairs) = (0f64, 0f64, 0usize);
+        for bag in bags.iter().take(scenes) {
             let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, dis)?;
-            let (w, h) = (seq.source_size.0 as i64, seq.source_size.1 as i64);
-            assert_eq!((w, h), (cfg.width, cfg.height));
+            let (w, h) = (i64::from(seq.source_size.0), i64::from(seq.source_size.1));
+            ensure!(
+                (w, h) == (cfg.width, cfg.height),
+                "{}: {w}x{h} bags, the ground truth must be at model size",
+                bag.display()
+            );
             let k = seq.k.unsqueeze(0);
-            let up = above_horizon(&k, h, w, 2.0);
-            for t in 0..seq.frames.len() - 1 {
-                let Some(p) = relative_pose(&seq, t + 1, t) else {
+            let up = above_horizon(&k, h, w, SKY_MARGIN_PX);
+            for t in 0..seq.frames.len().saturating_sub(1) {
+                // The flow of frame t+1 lives on frame t's grid and points into t+1.
+                let (Some(pose), Some(gt)) =
+                    (relative_pose(&seq, t + 1, t), &seq.frames[t].depth_gt)
+                else {
                     continue;
                 };
-                let Some(d) = &seq.frames[t].depth_gt else {
-                    continue;
-                };
-                let travel = p.narrow(0, 0, 3).select(1, 3).norm().double_value(&[]);
+                let travel = pose.narrow(0, 0, 3).select(1, 3).norm().double_value(&[]);
                 if travel < min_travel {
                     continue;
                 }
-                let d = Tensor::from_slice(d).view([1, 1, h, w]);
-                let shown = parallax(&seq.frames[t + 1].flow.unsqueeze(0), &p.unsqueeze(0), &k);
-                let sky = d.isinf().to_kind(Kind::Float) * &up;
-                let surf = d.lt(80.0).to_kind(Kind::Float) * &up;
-                nsky += sky.sum(Kind::Double).double_value(&[]);
-                nsurf += surf.sum(Kind::Double).double_value(&[]);
-                for (i, &x) in th.iter().enumerate() {
-                    let b = shown.lt(x).to_kind(Kind::Float);
-                    sky_below[i] += (&b * &sky).sum(Kind::Double).double_value(&[]);
-                    surf_below[i] += (&b * &surf).sum(Kind::Double).double_value(&[]);
+                pairs += 1;
+                let gt = Tensor::from_slice(gt).view([1, 1, h, w]);
+                let shown = parallax(&seq.frames[t + 1].flow.unsqueeze(0), &pose.unsqueeze(0), &k);
+                let sky = gt.isinf().to_kind(Kind::Float) * &up;
+                let surface = gt.lt(SURFACE_M).to_kind(Kind::Float) * &up;
+                let sum = |x: &Tensor| x.sum(Kind::Double).double_value(&[]);
+                sky_px += sum(&sky);
+                surface_px += sum(&surface);
+                for (i, &th) in THRESHOLDS_PX.iter().enumerate() {
+                    let under = shown.lt(th).to_kind(Kind::Float);
+                    sky_under[i] += sum(&(&under * &sky));
+                    surface_under[i] += sum(&(&under * &surface));
                 }
             }
         }
-        println!("{name} ({split}, {n} bags): above-horizon true sky {nsky:.0} px, surfaces < 80 m {nsurf:.0} px");
-        for (i, x) in th.iter().enumerate() {
+        println!(
+            "{name} flow, {split}, {} scenes, {pairs} frame pairs moving >= {min_travel} m: \
+             {sky_px:.0} px of true sky and {surface_px:.0} px of surfaces < {SURFACE_M} m above the horizon",
+            scenes.min(bags.len())
+        );
+        println!("| parallax under (px) | of the true sky | of the surfaces |");
+        println!("|---|---|---|");
+        for (i, th) in THRESHOLDS_PX.iter().enumerate() {
             println!(
-                "  parallax < {x:>4} px: sky {:.3}, surfaces {:.3}",
-                sky_below[i] / nsky,
-                surf_below[i] / nsurf
+                "| {th} | {:.3} | {:.3} |",
+                sky_under[i] / sky_px.max(1.0),
+                surface_under[i] / surface_px.max(1.0)
             );
         }
     }
