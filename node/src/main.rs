@@ -476,11 +476,13 @@ fn eval(args: EvalArgs) -> Result<()> {
         &args.data,
         &weights.oracle(),
         &weights.forecasters()?,
-        args.viz.as_deref(),
-        args.camera_height,
-        &args.split,
-        args.flow,
-        &args.sky_threshold,
+        &defnet_model::eval::EvalOptions {
+            split: &args.split,
+            flow: args.flow,
+            camera_height: args.camera_height,
+            sky_thresholds: &args.sky_threshold,
+            viz: args.viz.as_deref(),
+        },
     )?;
     println!(
         "{} {} forecasts from {}",

@@ -710,17 +710,35 @@ pub fn scene_markdown(scenes: &SceneTable) -> String {
     s
 }
 
-/// Evaluates `forecasters` (and the baselines) on the test split of `data`.
+/// How [`evaluate`] reads the data and the networks.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalOptions<'a> {
+    /// Which split of a dataset with a manifest (`test`; choose settings on `val`).
+    pub split: &'a str,
+    /// Flow input: the bags' flow topic or the built-in DIS.
+    pub flow: defnet_flow::FlowSource,
+    /// Camera height, metres: the metric scale of learned-pose models.
+    pub camera_height: f64,
+    /// Sky thresholds over the files' own ([`resolve_sky_thresholds`]).
+    pub sky_thresholds: &'a [SkyThreshold],
+    /// Write PNG strips (frame t | ground truth t+k | forecast | Copy-Last | error) here.
+    pub viz: Option<&'a Path>,
+}
+
+/// Evaluates `forecasters` (and the baselines) on a split of `data`.
 pub fn evaluate(
     data: &Path,
     oracle_path: &WeightFile,
     forecasters: &[WeightFile],
-    viz: Option<&Path>,
-    camera_height: f64,
-    split: &str,
-    flow: defnet_flow::FlowSource,
-    sky_thresholds: &[SkyThreshold],
+    opts: &EvalOptions,
 ) -> Result<Evaluation> {
+    let EvalOptions {
+        split,
+        flow,
+        camera_height,
+        sky_thresholds,
+        viz,
+    } = *opts;
     let (_ovs, mut oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
     // Learned-pose models give depth up to scale: their metric rows use the camera height.
     let learned = load_checkpoint(oracle_path)?.options.pose_source == PoseSource::Learned;
