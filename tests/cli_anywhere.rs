@@ -37,12 +37,7 @@ fn replay_from_another_folder_takes_the_weights_beside_its_params_file() {
     // A user's copy of the shipped weights, and a params file naming them relatively.
     let weights = conf.join("weights");
     std::fs::create_dir_all(&weights).unwrap();
-    for name in ["oracle", "defnet_k5", "defnet_k10"] {
-        for ext in ["safetensors", "json"] {
-            let f = format!("{name}.{ext}");
-            std::fs::copy(repo().join("models").join(&f), weights.join(&f)).unwrap();
-        }
-    }
+    common::copy_shipped_weights(&weights);
     let ci = std::fs::read_to_string(repo().join("launch-configs/ci.yaml")).unwrap();
     let (weights_line, n) = (
         ci.lines()

@@ -271,13 +271,7 @@ fn synth_and_contact_sheet_commands() {
 #[test]
 fn weights_show_and_set_sky_threshold() {
     let dir = tempfile::tempdir().unwrap();
-    let models = common::repo().join("models");
-    for name in ["oracle", "defnet_k5", "defnet_k10"] {
-        for ext in ["safetensors", "json"] {
-            let f = format!("{name}.{ext}");
-            std::fs::copy(models.join(&f), dir.path().join(&f)).unwrap();
-        }
-    }
+    common::copy_shipped_weights(dir.path());
     let show = |d: Option<&Path>| {
         let mut c = defnet();
         c.args(["weights", "show"]);

@@ -800,11 +800,6 @@ fn weights(command: WeightsCommand) -> Result<()> {
             println!("| network | horizon | size | sky head | sky threshold | steps | minutes |");
             println!("|---|---|---|---|---|---|---|");
             for (c, name) in networks(&set)? {
-                let k = if name == defnet_model::weights::ORACLE {
-                    "0".to_string()
-                } else {
-                    c.config.horizon.to_string()
-                };
                 let sky = match (c.config.sky_head, c.config.sky_residual) {
                     (false, _) => "no",
                     (true, false) => "yes",
@@ -815,8 +810,10 @@ fn weights(command: WeightsCommand) -> Result<()> {
                 } else {
                     "-".to_string()
                 };
+                // The Oracle's config has horizon 0 (the current frame).
                 println!(
-                    "| {name} | {k} | {}x{} | {sky} | {threshold} | {} | {:.1} |",
+                    "| {name} | {} | {}x{} | {sky} | {threshold} | {} | {:.1} |",
+                    c.config.horizon,
                     c.config.width,
                     c.config.height,
                     c.step,

@@ -50,6 +50,17 @@ pub fn defnet() -> Command {
     }
 }
 
+/// Copies the shipped set's networks (`models/`: the Oracle and both forecasters, weights
+/// and configs) into `to`, which must exist: a user's own copy of the built-in weights.
+pub fn copy_shipped_weights(to: &std::path::Path) {
+    for name in ["oracle", "defnet_k5", "defnet_k10"] {
+        for ext in ["safetensors", "json"] {
+            let f = format!("{name}.{ext}");
+            std::fs::copy(repo().join("models").join(&f), to.join(&f)).unwrap();
+        }
+    }
+}
+
 /// Every message of a bag, in log-time order; panics on any error.
 pub fn read_all(path: &std::path::Path) -> Vec<defnet_bag::BagMessage> {
     defnet_bag::BagReader::open(path)
