@@ -49,11 +49,15 @@ pub fn device_of(p: &NodeParams) -> Result<Device> {
     })
 }
 
-/// Identifies the weights of horizon `k`: preset, size, horizon and a CRC32 of the files.
+/// Identifies the weights of horizon `k`: preset, size, horizon and a CRC32 of the Oracle's
+/// and the forecaster's weights and configs (a sky threshold set with `defnet weights
+/// set-sky-threshold` changes what is published, so it changes the id too; the training
+/// options beside the config do not).
 pub fn model_id(weights: &WeightSet, k: usize, forecaster: &Forecaster) -> Result<String> {
     let mut h = crc32fast::Hasher::new();
     for f in [weights.oracle(), weights.forecaster(k)] {
         h.update(&f.weights()?);
+        h.update(&serde_json::to_vec(&f.checkpoint()?.config)?);
     }
     let c = &forecaster.config;
     Ok(format!(
@@ -187,6 +191,43 @@ impl Pipeline {
         self.diag.count(
             Reason::MalformedCdr,
             format!("message on {topic} dropped: {error}"),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use defnet_model::forecaster::Precision;
+    use defnet_model::weights::write_sky_threshold;
+
+    #[test]
+    fn the_model_id_follows_the_weights_and_their_sky_thresholds() {
+        let builtin = WeightSet::Builtin;
+        let forecaster = Forecaster::load(&builtin, &[5], Device::Cpu, Precision::F32).unwrap();
+        let shipped = model_id(&builtin, 5, &forecaster).unwrap();
+        assert!(shipped.starts_with("defnet-tiny-128x64-k5-"), "{shipped}");
+        assert_ne!(shipped, model_id(&builtin, 10, &forecaster).unwrap());
+        // A copy of the set has the same id; a threshold set on it changes the id.
+        let dir = tempfile::tempdir().unwrap();
+        // The built-in set is compiled from the repository's models/.
+        let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../models");
+        for name in ["oracle", "defnet_k5", "defnet_k10"] {
+            for ext in ["safetensors", "json"] {
+                let f = format!("{name}.{ext}");
+                std::fs::copy(models.join(&f), dir.path().join(&f)).unwrap();
+            }
+        }
+        let copy = WeightSet::Folder(dir.path().to_path_buf());
+        assert_eq!(model_id(&copy, 5, &forecaster).unwrap(), shipped);
+        write_sky_threshold(dir.path(), "defnet_k5", 3.5).unwrap();
+        let moved = model_id(&copy, 5, &forecaster).unwrap();
+        assert_ne!(moved, shipped);
+        write_sky_threshold(dir.path(), "defnet_k5", 3.0).unwrap();
+        assert_eq!(
+            model_id(&copy, 5, &forecaster).unwrap(),
+            shipped,
+            "3 is the shipped k5 threshold"
         );
     }
 }
