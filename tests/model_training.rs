@@ -95,34 +95,90 @@ fn forecaster_starts_exactly_as_copy_last() {
 }
 
 #[test]
-fn an_oracle_grown_an_image_skip_starts_as_the_oracle_it_came_from() {
+fn an_oracle_grown_an_image_skip_or_a_motion_hint_starts_as_the_oracle_it_came_from() {
     tch::manual_seed(5);
     let cfg = ModelConfig::tiny(0);
     let old_vs = nn::VarStore::new(tch::Device::Cpu);
     let old = Oracle::new(&old_vs.root(), &cfg);
-    let grown_vs = nn::VarStore::new(tch::Device::Cpu);
-    let grown = Oracle::new(
-        &grown_vs.root(),
-        &ModelConfig {
+    let image = Tensor::rand([2, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
+    // Any hint: the grown inputs start at zero, so what they read does not matter yet.
+    let hint = Tensor::rand([2, 2, 64, 128], (Kind::Float, tch::Device::Cpu)) * 5.0;
+    for grown_cfg in [
+        ModelConfig {
             decoder_image_skip: true,
             ..cfg.clone()
         },
+        ModelConfig {
+            motion_hint: true,
+            ..cfg.clone()
+        },
+    ] {
+        let grown_vs = nn::VarStore::new(tch::Device::Cpu);
+        let grown = Oracle::new(&grown_vs.root(), &grown_cfg);
+        let logit = |o: &Oracle| o.forward_parts(&image, Some(&hint)).0;
+        let before = (logit(&grown) - logit(&old)).abs().max().double_value(&[]);
+        assert!(
+            before > 1e-3,
+            "the two Oracles start equal ({before}): the test would prove nothing"
+        );
+        assert_eq!(copy_matching(&grown_vs, &old_vs), old_vs.len());
+        let diff = (logit(&grown) - logit(&old)).abs().max().double_value(&[]);
+        assert!(
+            diff < 1e-5,
+            "{grown_cfg:?}: the grown Oracle differs by {diff}"
+        );
+        // Once its hint weights move, the hinted Oracle reads the hint.
+        if grown_cfg.motion_hint {
+            tch::no_grad(|| {
+                for (name, mut v) in grown_vs.variables() {
+                    if name.ends_with("fuse0.weight") {
+                        let c = v.size()[1];
+                        let _ = v.narrow(1, c - 2, 2).fill_(0.1);
+                    }
+                }
+            });
+            let a = grown.forward_parts(&image, Some(&hint)).0;
+            let b = grown.forward_parts(&image, None).0;
+            assert!((a - b).abs().max().double_value(&[]) > 1e-3);
+        }
+    }
+}
+
+#[test]
+fn a_motion_hint_oracle_trains_and_its_forecasters_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 8);
+    let hinted = dir.path().join("hinted");
+    let (ok, err) = train_oracle(&full, &hinted, &["--steps", "2", "--motion-hint"]);
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&hinted)["config"]["motion_hint"], true);
+    assert_eq!(oracle_json(&hinted)["options"]["motion_hint"], true);
+    // Not built: forecasters that read frame t's hint.
+    let o = defnet()
+        .args([
+            "train",
+            "--stage",
+            "forecast",
+            "--horizons",
+            "5",
+            "--steps",
+            "1",
+        ])
+        .args(["--batch", "2", "--data"])
+        .arg(&full)
+        .arg("--out")
+        .arg(&hinted)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("motion-hint"), "{err}");
+    // The hint is triangulated with the odometry: a drive without /tf is refused.
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("no_tf"),
+        &["--steps", "1", "--motion-hint"],
     );
-    let image = Tensor::rand([2, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
-    let before = (grown.forward(&image) - old.forward(&image))
-        .abs()
-        .max()
-        .double_value(&[]);
-    assert!(
-        before > 1e-3,
-        "the two Oracles start equal ({before}): the test would prove nothing"
-    );
-    assert_eq!(copy_matching(&grown_vs, &old_vs), old_vs.len());
-    let diff = (grown.forward(&image) - old.forward(&image))
-        .abs()
-        .max()
-        .double_value(&[]);
-    assert!(diff < 1e-5, "the grown Oracle differs by {diff}");
+    assert!(!ok && err.contains("motion_hint"), "{err}");
 }
 
 #[test]
@@ -561,13 +617,25 @@ fn a_wide_baseline_and_the_out_of_view_mask_change_the_photometric_term() {
         m > 0.0 && (m - b).abs() > 1e-6 * b,
         "without {b}, masked {m}"
     );
-    // Learned poses: refused, naming the option.
+    // Learned poses (the drive without /tf): the wide poses chain the pose net's, and the
+    // wide term adds its error to the same first batch.
+    let learned = ["--steps", "1", "--seed", "3"];
+    let lbase = dir.path().join("learned_base");
+    let (ok, err) = train_oracle(&bag, &lbase, &learned);
+    assert!(ok, "{err}");
+    let lwide = dir.path().join("learned_wide");
     let (ok, err) = train_oracle(
         &bag,
-        &dir.path().join("learned"),
-        &["--steps", "1", "--wide-baseline", "3"],
+        &lwide,
+        &[&learned[..], &["--wide-baseline", "3"]].concat(),
     );
-    assert!(!ok && err.contains("wide_baseline"), "{err}");
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&lwide)["options"]["pose_source"], "learned");
+    let (b, w) = (first_photometric(&lbase), first_photometric(&lwide));
+    assert!(
+        b > 0.0 && w > 1.2 * b,
+        "learned poses: photometric without {b}, with the wide term {w}"
+    );
 }
 
 /// Oracle runs that label sky: odometry poses, a fixed seed, a baseline wide enough to

@@ -613,6 +613,11 @@ struct TrainArgs {
     /// (the encoder's finest level is at half resolution); the forecasters inherit it.
     #[arg(long)]
     decoder_image_skip: bool,
+    /// Oracle stage: the depth decoder also reads what the previous frame's flow and the
+    /// odometry triangulate (an inverse depth and how far to trust it), at every stage.
+    /// Forecasters on such an Oracle are not supported yet.
+    #[arg(long)]
+    motion_hint: bool,
     /// Forecast stage: weight of Eq. 2 as a dense loss (forecast features against the frozen
     /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_FEATURE_LOSS)]
@@ -624,8 +629,9 @@ struct TrainArgs {
     /// (DIS on their images with the node's `flow.*` defaults), as the node will see it.
     #[arg(long, value_enum, default_value = "topic")]
     flow: defnet_flow::FlowSource,
-    /// Odometry poses: add a photometric term with sources this many frames from the target
-    /// (more parallax for far things and the focus of expansion); 0 turns it off.
+    /// Add a photometric term with sources this many frames from the target (more parallax
+    /// for far things and the focus of expansion; learned poses chain the pose net's between
+    /// neighbouring frames); 0 turns it off.
     #[arg(long, default_value_t = 0)]
     wide_baseline: usize,
     /// Leave photometric samples that fall outside their source image out of the loss
@@ -689,6 +695,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.prior_weight = args.prior_weight;
         o.prior_automask = args.prior_automask;
         o.decoder_image_skip = args.decoder_image_skip;
+        o.motion_hint = args.motion_hint;
         o.wide_baseline = args.wide_baseline;
         o.mask_out_of_view = args.mask_out_of_view;
         o.sky_prior = args.sky_prior;

@@ -76,6 +76,14 @@ pub struct ModelConfig {
     /// (Copy-Last's), and training learns how the skyline moves. Off: files from before it.
     #[serde(default)]
     pub sky_residual: bool,
+    /// The depth decoder also reads, at every level, what the previous frame's optical flow
+    /// and the ego-motion triangulate for the current frame (`geometry::motion_hint`: an
+    /// inverse depth and how far to trust it). Its new input channels start at zero, so a
+    /// decoder grown from one without it computes what that one did. Where a frame has no
+    /// pose or no previous frame the hint is zeros (nothing to trust). Off: the paper's
+    /// model, and files from before it.
+    #[serde(default)]
+    pub motion_hint: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -108,6 +116,7 @@ impl ModelConfig {
             sky_head: false,
             sky_threshold: 0.0,
             sky_residual: false,
+            motion_hint: false,
         }
     }
 
@@ -136,6 +145,7 @@ impl ModelConfig {
             sky_head: false,
             sky_threshold: 0.0,
             sky_residual: false,
+            motion_hint: false,
         }
     }
 

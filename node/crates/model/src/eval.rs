@@ -9,7 +9,7 @@ use super::data::{
 use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, sky_to_far, DeFNet, Oracle};
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
-use super::train::{load_checkpoint, load_oracle, PoseSource};
+use super::train::{frame_motion_hint, load_checkpoint, load_oracle, PoseSource};
 use crate::weights::{resolve_sky_thresholds, SkyThreshold, WeightFile};
 use anyhow::Result;
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -784,8 +784,18 @@ pub fn evaluate(
             let (oracle_depth, oracle_sky): (Vec<Tensor>, Vec<Option<Tensor>>) = feats
                 .iter()
                 .zip(&normalised)
-                .map(|(f, i)| {
-                    let (logit, sky) = oracle.decoder.forward_parts(f, i, Some(None));
+                .enumerate()
+                .map(|(t, (f, i))| {
+                    // The flow as given: noise is a training augmentation.
+                    let hint = oracle
+                        .decoder
+                        .reads_motion_hint()
+                        .then(|| frame_motion_hint(&seq, t, 0.0).map(|h| h.unsqueeze(0)))
+                        .flatten();
+                    let (logit, sky) =
+                        oracle
+                            .decoder
+                            .forward_parts(f, i, hint.as_ref(), Some(None));
                     let published =
                         sky_to_far(&logit, sky.as_ref(), oracle.decoder.sky_threshold());
                     (
@@ -1181,7 +1191,10 @@ mod tests {
         let k10 = nets.iter().find(|n| n.name == "defnet_k10").unwrap();
         let out = tch::no_grad(|| {
             let rgb = oracle.encoder.forward(&image);
-            let sky_t = oracle.decoder.forward_parts(&rgb, &image, Some(None)).1;
+            let sky_t = oracle
+                .decoder
+                .forward_parts(&rgb, &image, None, Some(None))
+                .1;
             let window: Vec<Vec<Tensor>> = (0..cfg.window)
                 .map(|_| rgb.iter().map(Tensor::shallow_clone).collect())
                 .collect();

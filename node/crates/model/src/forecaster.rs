@@ -200,7 +200,7 @@ impl Forecaster {
             .then(|| {
                 self.oracle
                     .decoder
-                    .forward_parts(&last.rgb, latest, Some(None))
+                    .forward_parts(&last.rgb, latest, None, Some(None))
                     .1
             })
             .flatten();

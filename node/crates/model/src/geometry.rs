@@ -203,6 +203,88 @@ pub fn parallax(flow: &Tensor, t_other_target: &Tensor, k: &Tensor) -> Tensor {
         .sqrt()
 }
 
+/// Bilinear backward warp of features by a flow field (pixels of that level): output pixel
+/// p takes `x` at p + flow(p), border-padded.
+pub fn warp_features(x: &Tensor, flow: &Tensor) -> Tensor {
+    let s = x.size();
+    let (h, w) = (s[2], s[3]);
+    let opts = (x.kind(), x.device());
+    let u = Tensor::arange(w, opts)
+        .view([1, 1, w])
+        .expand([s[0], h, w], true);
+    let v = Tensor::arange(h, opts)
+        .view([1, h, 1])
+        .expand([s[0], h, w], true);
+    let gu = ((u + flow.select(1, 0)) * 2.0 + 1.0) / w as f64 - 1.0;
+    let gv = ((v + flow.select(1, 1)) * 2.0 + 1.0) / h as f64 - 1.0;
+    x.grid_sampler(&Tensor::stack(&[gu, gv], 3), 0, 1, false)
+}
+
+/// The backward flow of a forward one: `flow` (B x 2 x H x W, pixels) on frame a's grid
+/// pointing into frame b -> the flow on b's grid pointing into a, by the fixed point
+/// g(q) = -f(q + g(q)) from g = -f, `iterations` rounds. Exact for a flow that varies
+/// slowly; where a surface is occluded in b, a pixel takes the flow of what lands there.
+pub fn invert_flow(flow: &Tensor, iterations: usize) -> Tensor {
+    let mut g = -flow;
+    for _ in 0..iterations {
+        g = -warp_features(flow, &g);
+    }
+    g
+}
+
+/// Two-view triangulation of every target pixel: its correspondence in another camera is
+/// `flow` (B x 2 x H x W, pixels, on the target's grid into the other frame), with
+/// `T_other_target` and K (B x 3 x 3). Returns the inverse depth along z (B x 1 x H x W, in
+/// the inverse of the translation's unit; least squares over both image axes, so noise can
+/// make it negative) and the baseline: how far, in pixels, the translation moves a point at
+/// depth 1 seen at the correspondence (the parallax is about baseline / depth). Where the baseline
+/// is small, at the focus of expansion or standing still, the inverse depth is noise.
+pub fn triangulate(flow: &Tensor, t_other_target: &Tensor, k: &Tensor) -> (Tensor, Tensor) {
+    let (b, h, w) = (flow.size()[0], flow.size()[2], flow.size()[3]);
+    let pix = pixel_grid(h, w, flow.kind(), flow.device()).unsqueeze(0);
+    let rotation = t_other_target.narrow(1, 0, 3).narrow(2, 0, 3);
+    let translation = t_other_target.narrow(1, 0, 3).narrow(2, 3, 1);
+    // The other camera sees the point z x (x = K^-1 p) at K (z R x + t) = z a + c.
+    let a = k.matmul(&rotation).matmul(&k.inverse()).matmul(&pix);
+    let c = k.matmul(&translation);
+    let q = pix.narrow(1, 0, 2) + flow.reshape([b, 2, h * w]);
+    // q = (z a_xy + c_xy) / (z a_z + c_z), so with rho = 1/z: a_xy - q a_z = rho (q c_z - c_xy).
+    let lhs = a.narrow(1, 0, 2) - &q * a.narrow(1, 2, 1);
+    let per_rho = &q * c.narrow(1, 2, 1) - c.narrow(1, 0, 2);
+    let norm2 = per_rho
+        .square()
+        .sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+    let rho =
+        (lhs * &per_rho).sum_dim_intlist([1i64].as_slice(), true, Kind::Float) / (&norm2 + 1e-9);
+    (rho.view([b, 1, h, w]), norm2.sqrt().view([b, 1, h, w]))
+}
+
+/// Depth at which [`motion_hint`]'s first channel is 1, metres.
+pub const HINT_DEPTH_M: f64 = 10.0;
+/// Largest value of [`motion_hint`]'s first channel (depth `HINT_DEPTH_M` / 10 = 1 m).
+pub const HINT_MAX: f64 = 10.0;
+/// Baseline at which [`motion_hint`]'s second channel is tanh(1), pixels (at 1 m).
+pub const HINT_BASELINE_PX: f64 = 16.0;
+
+/// What the previous frame's optical flow and the ego-motion say about the depth of the
+/// current frame, B x 2 x H x W on its grid ([`crate::config::ModelConfig::motion_hint`]):
+/// the triangulated inverse depth times [`HINT_DEPTH_M`], clamped to [0, [`HINT_MAX`]], and
+/// how far it can be trusted, tanh(baseline / [`HINT_BASELINE_PX`]) in [0, 1) (0 where the
+/// camera did not move). `flow` is the current frame's input flow (from the previous frame,
+/// on the previous frame's grid, pixels), `t_prev_cur` maps the current camera's points into
+/// the previous camera's (metres), K is B x 3 x 3 at the flow's resolution.
+pub fn motion_hint(flow: &Tensor, t_prev_cur: &Tensor, k: &Tensor) -> Tensor {
+    let back = invert_flow(flow, 3);
+    let (rho, baseline) = triangulate(&back, t_prev_cur, k);
+    Tensor::cat(
+        &[
+            (rho * HINT_DEPTH_M).clamp(0.0, HINT_MAX),
+            (baseline / HINT_BASELINE_PX).tanh(),
+        ],
+        1,
+    )
+}
+
 /// 1 for the pixel rows that lie more than `margin_px` above the horizon of a level camera
 /// (row `cy`: where the ground plane's points at infinity project), else 0. K is B x 3 x 3
 /// (pixels); returns B x 1 x H x W. On a flat road nothing lower than the camera is seen
@@ -356,6 +438,90 @@ mod tests {
         assert!(max_abs(&parallax(&b, &moved, &kk)) < 1e-3);
         let near = rigid_flow(&depth, &moved, &kk);
         assert!(parallax(&near, &moved, &kk).min().double_value(&[]) > 0.1);
+    }
+
+    #[test]
+    fn inverted_flow_undoes_a_smooth_forward_flow() {
+        // A flow that varies across the image: a zoom about a point plus a shift.
+        let (h, w) = (16i64, 24i64);
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let u = Tensor::arange(w, opts)
+            .view([1, 1, 1, w])
+            .expand([1, 1, h, w], true);
+        let v = Tensor::arange(h, opts)
+            .view([1, 1, h, 1])
+            .expand([1, 1, h, w], true);
+        let f = Tensor::cat(&[(&u - 11.5) * 0.05 + 0.7, (&v - 7.5) * 0.05 - 0.4], 1);
+        let g = invert_flow(&f, 3);
+        // Following f then g lands back where it started (inside the border).
+        let round = &f + warp_features(&g, &f);
+        let inner = round.narrow(2, 3, h - 6).narrow(3, 3, w - 6);
+        assert!(max_abs(&inner) < 1e-3, "{}", max_abs(&inner));
+        // The zero-round estimate, -f, is off by the flow's gradient times itself.
+        assert!(
+            max_abs(
+                &(&f + warp_features(&(-&f), &f))
+                    .narrow(2, 3, h - 6)
+                    .narrow(3, 3, w - 6)
+            ) > 1e-2
+        );
+    }
+
+    #[test]
+    fn triangulation_recovers_the_depth_that_made_the_flow() {
+        let (h, w) = (12i64, 20i64);
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let kk = k(18.0, 9.5, 5.5);
+        // Depth varies per pixel; the other camera moved forward, sideways and turned.
+        let depth = Tensor::rand([1, 1, h, w], opts) * 30.0 + 2.0;
+        let t_ot = transform_from_parameters(
+            &t(&[0.01, -0.03, 0.005], &[1, 3]),
+            &t(&[0.4, -0.05, -1.2], &[1, 3]),
+            false,
+        );
+        let flow = rigid_flow(&depth, &t_ot, &kk);
+        let (rho, baseline) = triangulate(&flow, &t_ot, &kk);
+        assert!(
+            max_abs(&(&rho * &depth - 1.0)) < 1e-3,
+            "{}",
+            max_abs(&(&rho * &depth - 1.0))
+        );
+        // The parallax a point shows is baseline / depth, up to the rotation's change of the
+        // ray's z (a few percent at these angles).
+        let shown = parallax(&flow, &t_ot, &kk);
+        let off = max_abs(&((&baseline / &depth) / shown.clamp_min(1e-3) - 1.0));
+        assert!(off < 0.03, "{off}");
+        // Standing still there is no baseline, and no depth to read.
+        let eye = Tensor::eye(4, opts).unsqueeze(0);
+        let (_, none) = triangulate(&flow.zeros_like(), &eye, &kk);
+        assert!(max_abs(&none) < 1e-6);
+    }
+
+    #[test]
+    fn the_motion_hint_reads_the_current_frames_depth_from_the_previous_frames_flow() {
+        // A fronto-parallel wall 8 m ahead; the camera moves 1 m sideways: every pixel of
+        // the previous frame moves f * 1 / 8 = 2.5 px, and the hint reads 10 m / 8 m = 1.25.
+        let (h, w) = (10i64, 24i64);
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let kk = k(20.0, 11.5, 4.5);
+        let depth = Tensor::full([1, 1, h, w], 8.0, opts);
+        // T_prev_cur: the current camera sits 1 m to the right of the previous one.
+        let t_prev_cur = transform_from_parameters(
+            &t(&[0.0, 0.0, 0.0], &[1, 3]),
+            &t(&[1.0, 0.0, 0.0], &[1, 3]),
+            false,
+        );
+        // The input flow runs from the previous frame into the current one, on the previous grid.
+        let flow = rigid_flow(&depth, &invert_transform(&t_prev_cur), &kk);
+        assert!(max_abs(&(flow.select(1, 0) + 2.5)) < 1e-4);
+        let hint = motion_hint(&flow, &t_prev_cur, &kk);
+        assert_eq!(hint.size(), vec![1, 2, h, w]);
+        assert!(max_abs(&(hint.select(1, 0) - 1.25)) < 1e-3);
+        assert!(max_abs(&(hint.select(1, 1) - (20.0f64 / HINT_BASELINE_PX).tanh())) < 1e-4);
+        // Standing still: no baseline, nothing to trust, and an inverse depth of 0.
+        let eye = Tensor::eye(4, opts).unsqueeze(0);
+        let still = motion_hint(&flow.zeros_like(), &eye, &kk);
+        assert!(max_abs(&still) < 1e-6);
     }
 
     #[test]

@@ -112,6 +112,7 @@ pub struct DepthDecoder {
     fuse: Vec<nn::Conv2D>,
     out: nn::Conv2D,
     image_skip: bool,
+    motion_hint: bool,
     sky: Option<SkyHead>,
     sky_threshold: f64,
 }
@@ -205,16 +206,22 @@ pub fn sky_to_far(logit: &Tensor, sky: Option<&Tensor>, threshold: f64) -> Tenso
 /// Channels of the image that [`DepthDecoder`]'s last stage sees with `image_skip`.
 const IMAGE_SKIP_CHANNELS: i64 = 3;
 
+/// Channels of [`crate::geometry::motion_hint`], read by every stage of a [`DepthDecoder`]
+/// with `motion_hint`.
+pub const MOTION_HINT_CHANNELS: i64 = 2;
+
 impl DepthDecoder {
     /// `image_skip`: the last stage also sees the (normalised) image, see
     /// [`ModelConfig::decoder_image_skip`].
     pub fn new(p: nn::Path, enc: &[i64], dec: &[i64], image_skip: bool) -> Self {
-        Self::with_sky(p, enc, dec, image_skip, None, false)
+        Self::with_sky(p, enc, dec, image_skip, None, false, false)
     }
 
     /// [`DepthDecoder::new`], with a sky head if `sky` holds its threshold
     /// ([`ModelConfig::sky_head`], [`ModelConfig::sky_threshold`]), residual with
-    /// `sky_residual` ([`ModelConfig::sky_residual`]).
+    /// `sky_residual` ([`ModelConfig::sky_residual`]), reading the motion hint at every
+    /// stage with `motion_hint` ([`ModelConfig::motion_hint`]; its channels come last, so
+    /// [`crate::train::copy_matching`] grows a decoder without them with zeros there).
     pub fn with_sky(
         p: nn::Path,
         enc: &[i64],
@@ -222,6 +229,7 @@ impl DepthDecoder {
         image_skip: bool,
         sky: Option<f64>,
         sky_residual: bool,
+        motion_hint: bool,
     ) -> Self {
         let n = enc.len();
         let mut up = Vec::new();
@@ -234,13 +242,21 @@ impl DepthDecoder {
                 0 => 0,
                 _ => enc[l - 1],
             };
-            fuse.push(conv(&p / format!("fuse{l}"), dec[l] + skip, dec[l], 3, 1));
+            let hint = if motion_hint { MOTION_HINT_CHANNELS } else { 0 };
+            fuse.push(conv(
+                &p / format!("fuse{l}"),
+                dec[l] + skip + hint,
+                dec[l],
+                3,
+                1,
+            ));
         }
         DepthDecoder {
             up,
             fuse,
             out: conv(&p / "disp", dec[0], 1, 3, 1),
             image_skip,
+            motion_hint,
             sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0], sky_residual)),
             sky_threshold: sky.unwrap_or(0.0),
         }
@@ -265,7 +281,12 @@ impl DepthDecoder {
     /// Disparity logit from the encoder's features and `image`, the normalised image at
     /// full resolution (B x 3 x H x W; read only with `image_skip`).
     pub fn forward(&self, feats: &[Tensor], image: &Tensor) -> Tensor {
-        self.forward_parts(feats, image, None).0
+        self.forward_parts(feats, image, None, None).0
+    }
+
+    /// Whether the decoder reads the motion hint ([`ModelConfig::motion_hint`]).
+    pub fn reads_motion_hint(&self) -> bool {
+        self.motion_hint
     }
 
     /// Whether the sky head corrects the Oracle's sky of frame t ([`ModelConfig::sky_residual`]).
@@ -275,11 +296,13 @@ impl DepthDecoder {
 
     /// The disparity logit and, with `sky` and a sky head, the sky logit (B x 1 x H x W).
     /// `sky` holds what a residual head corrects: the Oracle's sky logit of frame t (`None`
-    /// inside for a plain head).
+    /// inside for a plain head). `hint` is the motion hint at full resolution (B x 2 x H x W,
+    /// [`crate::geometry::motion_hint`]), read only with `motion_hint`; `None` reads as zeros.
     pub fn forward_parts(
         &self,
         feats: &[Tensor],
         image: &Tensor,
+        hint: Option<&Tensor>,
         sky: Option<Option<&Tensor>>,
     ) -> (Tensor, Option<Tensor>) {
         let n = feats.len();
@@ -290,6 +313,16 @@ impl DepthDecoder {
                 x = Tensor::cat(&[&x, &feats[l - 1]], 1);
             } else if self.image_skip {
                 x = Tensor::cat(&[&x, &image_like(image, &x)], 1);
+            }
+            if self.motion_hint {
+                let s = x.size();
+                let h = match hint {
+                    // Area averages: the trust channel then says how much of a cell moved.
+                    Some(h) if h.size()[2..] != s[2..] => h.adaptive_avg_pool2d([s[2], s[3]]),
+                    Some(h) => h.shallow_clone(),
+                    None => x.zeros_like().narrow(1, 0, MOTION_HINT_CHANNELS),
+                };
+                x = Tensor::cat(&[&x, &h.to_kind(x.kind())], 1);
             }
             x = self.fuse[i].forward(&x).elu();
         }
@@ -382,6 +415,7 @@ impl Oracle {
                 cfg.decoder_image_skip,
                 cfg.sky_head.then_some(cfg.sky_threshold),
                 false,
+                cfg.motion_hint,
             ),
         }
     }
@@ -392,11 +426,12 @@ impl Oracle {
         self.decoder.forward(&self.encoder.forward(&image), &image)
     }
 
-    /// The disparity logit and, with a sky head, the sky logit of images B x 3 x H x W.
-    pub fn forward_parts(&self, image: &Tensor) -> (Tensor, Option<Tensor>) {
+    /// The disparity logit and, with a sky head, the sky logit of images B x 3 x H x W;
+    /// `hint` as [`DepthDecoder::forward_parts`]'s.
+    pub fn forward_parts(&self, image: &Tensor, hint: Option<&Tensor>) -> (Tensor, Option<Tensor>) {
         let image = normalise(image);
         self.decoder
-            .forward_parts(&self.encoder.forward(&image), &image, Some(None))
+            .forward_parts(&self.encoder.forward(&image), &image, hint, Some(None))
     }
 }
 
@@ -627,21 +662,7 @@ impl FlowForecaster {
     }
 }
 
-/// Bilinear backward warp of features by a flow field (pixels of that level).
-pub fn warp_features(x: &Tensor, flow: &Tensor) -> Tensor {
-    let s = x.size();
-    let (h, w) = (s[2], s[3]);
-    let opts = (x.kind(), x.device());
-    let u = Tensor::arange(w, opts)
-        .view([1, 1, w])
-        .expand([s[0], h, w], true);
-    let v = Tensor::arange(h, opts)
-        .view([1, h, 1])
-        .expand([s[0], h, w], true);
-    let gu = ((u + flow.select(1, 0)) * 2.0 + 1.0) / w as f64 - 1.0;
-    let gv = ((v + flow.select(1, 1)) * 2.0 + 1.0) / h as f64 - 1.0;
-    x.grid_sampler(&Tensor::stack(&[gu, gv], 3), 0, 1, false)
-}
+pub use crate::geometry::warp_features;
 
 /// Local correlation (cost volume) of two feature maps within `radius`: B x (2r+1)^2 x H x W.
 pub fn local_correlation(a: &Tensor, b: &Tensor, radius: i64) -> Tensor {
@@ -779,6 +800,7 @@ impl DeFNet {
                 cfg.decoder_image_skip,
                 cfg.sky_head.then_some(cfg.sky_threshold),
                 cfg.sky_residual,
+                cfg.motion_hint,
             ),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",
@@ -812,7 +834,7 @@ impl DeFNet {
         let feats = self.rgb_forecaster.forward(rgb);
         let (logit, sky) = self
             .depth_decoder
-            .forward_parts(&feats, image_t, Some(sky_t));
+            .forward_parts(&feats, image_t, None, Some(sky_t));
         if !self.use_flow {
             let s = logit.size();
             return DeFNetOutput {
@@ -877,7 +899,7 @@ mod tests {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let oracle = Oracle::new(&vs.root(), &cfg);
         let image = Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
-        let (logit, sky) = oracle.forward_parts(&image);
+        let (logit, sky) = oracle.forward_parts(&image, None);
         let sky = sky.expect("a sky head");
         assert_eq!(sky.size(), logit.size());
         sky.square().sum(Kind::Float).backward();
@@ -919,6 +941,7 @@ mod tests {
             false,
             Some(0.0),
             true,
+            false,
         );
         assert!(decoder.sky_residual());
         let image = normalise(&Tensor::rand(
@@ -927,7 +950,7 @@ mod tests {
         ));
         let feats = encoder.forward(&image);
         let sky_t = Tensor::randn([1, 1, 64, 128], (Kind::Float, tch::Device::Cpu)) * 5.0;
-        let sky_of = |s: &Tensor| decoder.forward_parts(&feats, &image, Some(Some(s))).1;
+        let sky_of = |s: &Tensor| decoder.forward_parts(&feats, &image, None, Some(Some(s))).1;
         let start = sky_of(&sky_t).expect("a sky head");
         assert_eq!((&start - &sky_t).abs().max().double_value(&[]), 0.0);
         // A trained correction depends on the sky it corrects.

@@ -4,12 +4,12 @@
 
 use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
-use super::geometry::{above_horizon, parallax, rigid_flow};
+use super::geometry::{above_horizon, motion_hint, parallax, rigid_flow};
 use super::losses::{
     far_prior, logit_prior, pose_consistency, pyramid_photometric_loss, sky_bce, smoothness,
     LossWeights, Views,
 };
-use super::nets::{logit_to_depth, normalise, DeFNet, Oracle, SKY_HEAD_PATH};
+use super::nets::{logit_to_depth, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH};
 use super::pose::{PoseNet, PoseNetOptions};
 use crate::weights::WeightFile;
 use anyhow::{Context, Result};
@@ -127,6 +127,11 @@ pub struct TrainOptions {
     /// start is that Oracle exactly.
     #[serde(default)]
     pub decoder_image_skip: bool,
+    /// Oracle stage: the depth decoder also reads the motion hint, what the previous frame's
+    /// flow (with `flow_noise`) and the odometry triangulate ([`ModelConfig::motion_hint`]).
+    /// With `init` from an Oracle without it, the new input channels start at zero.
+    #[serde(default)]
+    pub motion_hint: bool,
     /// Start from the weights in this file (every variable whose name and shape match): for
     /// the Oracle stage the depth net of any Oracle, and the pose net of a learned-pose one,
     /// e.g. to fine-tune the shipped Oracle on drives of your own; for the forecast stage a
@@ -174,12 +179,12 @@ pub struct TrainOptions {
     /// Files from before it: the topic.
     #[serde(default = "topic_flow")]
     pub flow_source: FlowSource,
-    /// Odometry poses: a second photometric term with the target's neighbours this many
-    /// frames away (its own per-pixel minimum and automask), added with the first one's
-    /// weight. Far things and things near the focus of expansion move under a pixel
-    /// between neighbouring frames, whatever their depth; N frames give them N times the
-    /// parallax. Sources beyond a drive's ends are clamped to its first or last frame.
-    /// 0: off (files from before it).
+    /// A second photometric term with the target's neighbours this many frames away (its
+    /// own per-pixel minimum and automask), added with the first one's weight. Far things
+    /// and things near the focus of expansion move under a pixel between neighbouring
+    /// frames, whatever their depth; N frames give them N times the parallax. Sources beyond
+    /// a drive's ends are clamped to its first or last frame. With learned poses the wide
+    /// poses chain the pose net's between neighbouring frames. 0: off (files from before it).
     #[serde(default)]
     pub wide_baseline: usize,
     /// Leave samples that fall outside their source image out of the photometric minimum
@@ -316,6 +321,7 @@ impl TrainOptions {
             prior_weight: DEFAULT_PRIOR_WEIGHT,
             prior_automask: false,
             decoder_image_skip: false,
+            motion_hint: false,
             init: None,
             pose_translation_scale: DEFAULT_POSE_TRANSLATION_SCALE,
             pose_flow: true,
@@ -418,6 +424,96 @@ fn odometry_poses(
         .collect()
 }
 
+/// The neighbouring pairs (source, target) whose poses chain from `source` to `target`:
+/// T_s_t = T_s_(s+1) ... T_(t-1)_t, or T_s_(s-1) ... T_(t+1)_t for a later source; none
+/// where the two coincide.
+fn chain_steps(source: usize, target: usize) -> Vec<(usize, usize)> {
+    if source < target {
+        (source..target).map(|a| (a, a + 1)).collect()
+    } else {
+        (target..source).rev().map(|a| (a + 1, a)).collect()
+    }
+}
+
+/// `T_source_target` for sources 0 and 1 of a batch as products of poses between
+/// neighbouring frames (B x 4 x 4; the identity where source and target coincide), so that
+/// learned poses reach a wide baseline although the pose net sees only neighbours.
+/// `pair_poses` gives `T_source_target` (4 x 4) of each (sequence, source, target) it is
+/// handed, in order; each pair is asked for once.
+fn chained_poses(
+    batch: &[(usize, usize, [usize; 2])],
+    device: tch::Device,
+    pair_poses: impl FnOnce(&[(usize, usize, usize)]) -> Vec<Tensor>,
+) -> Vec<Tensor> {
+    let mut pairs: Vec<(usize, usize, usize)> = Vec::new();
+    for &(si, t, src) in batch {
+        for s in src {
+            for (a, b) in chain_steps(s, t) {
+                if !pairs.contains(&(si, a, b)) {
+                    pairs.push((si, a, b));
+                }
+            }
+        }
+    }
+    let poses = pair_poses(&pairs);
+    let eye = Tensor::eye(4, (Kind::Float, device));
+    (0..2)
+        .map(|i| {
+            let chains: Vec<Tensor> = batch
+                .iter()
+                .map(|&(si, t, src)| {
+                    chain_steps(src[i], t)
+                        .iter()
+                        .fold(eye.shallow_clone(), |acc, &(a, b)| {
+                            let j = pairs
+                                .iter()
+                                .position(|p| *p == (si, a, b))
+                                .expect("every step was collected above");
+                            acc.matmul(&poses[j].to_device(device))
+                        })
+                })
+                .collect();
+            Tensor::stack(&chains, 0)
+        })
+        .collect()
+}
+
+/// Pose-net pairs per forward in [`pose_net_pairs`].
+const POSE_CHUNK: usize = 32;
+
+/// The pose net's `T_source_target` (4 x 4 each) for (sequence, source, target) pairs of
+/// neighbouring frames, batched. Run it without gradient: the pose net trains on the
+/// view synthesis' own neighbouring pairs.
+fn pose_net_pairs(
+    net: &PoseNet,
+    seqs: &[Sequence],
+    pairs: &[(usize, usize, usize)],
+    device: tch::Device,
+) -> Vec<Tensor> {
+    let mut poses = Vec::with_capacity(pairs.len());
+    for chunk in pairs.chunks(POSE_CHUNK) {
+        let images = |pick: fn(&(usize, usize, usize)) -> usize| {
+            stack(
+                &chunk
+                    .iter()
+                    .map(|p| &seqs[p.0].frames[pick(p)].image)
+                    .collect::<Vec<_>>(),
+                device,
+            )
+        };
+        let flow = net.uses_flow().then(|| {
+            let f: Vec<Tensor> = chunk
+                .iter()
+                .map(|&(si, a, b)| pair_flow(&seqs[si], a, b))
+                .collect();
+            stack(&f.iter().collect::<Vec<_>>(), device)
+        });
+        let out = net.forward(&images(|p| p.1), &images(|p| p.2), flow.as_ref());
+        poses.extend((0..chunk.len() as i64).map(|i| out.get(i)));
+    }
+    poses
+}
+
 /// Loss of a predicted disparity logit for `target` seen from `sources` with odometry poses;
 /// `prediction` is that logit and, with a sky head, the sky logit.
 fn view_synthesis_loss(
@@ -506,7 +602,7 @@ fn view_synthesis_loss(
     let sky = (opt.sky_prior > 0.0 || sky_head.is_some()) && pose.is_none();
     let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
-    if opt.wide_baseline > 0 && pose.is_none() {
+    if opt.wide_baseline > 0 {
         let n = opt.wide_baseline;
         let wide: Vec<(usize, usize, [usize; 2])> = batch
             .iter()
@@ -516,7 +612,14 @@ fn view_synthesis_loss(
             })
             .collect();
         let sources = source_images(seqs, &wide, device);
-        let wide_poses = odometry_poses(seqs, &wide, device);
+        let wide_poses = match pose {
+            None => odometry_poses(seqs, &wide, device),
+            Some((net, _)) => tch::no_grad(|| {
+                chained_poses(&wide, device, |pairs| {
+                    pose_net_pairs(net, seqs, pairs, device)
+                })
+            }),
+        };
         let (wide_photo, wide_mask) = photometric(&sources, &wide_poses);
         photo += wide_photo;
         if let Some(u) = &mut unexplained {
@@ -624,6 +727,26 @@ fn view_synthesis_loss(
             flow_err,
             sky_err,
         ],
+    )
+}
+
+/// The motion hint of frame `t` of `seq` (2 x H x W, [`motion_hint`]): from frame t's input
+/// flow (with [`noisy_flow`] of `flow_noise` pixels, the same augmentation as the flow terms)
+/// and the odometry from t to t-1. `None` for the first frame and without poses.
+pub fn frame_motion_hint(seq: &Sequence, t: usize, flow_noise: f64) -> Option<Tensor> {
+    let prev = t.checked_sub(1)?;
+    let pose = relative_pose(seq, prev, t)?;
+    let flow = noisy_flow(&seq.frames[t].flow.unsqueeze(0), flow_noise);
+    Some(motion_hint(&flow, &pose.unsqueeze(0), &seq.k.unsqueeze(0)).squeeze_dim(0))
+}
+
+/// The hint of a frame with nothing to triangulate: zeros at the size of its `flow`
+/// (2 x H x W).
+pub fn zero_hint(flow: &Tensor) -> Tensor {
+    let s = flow.size();
+    Tensor::zeros(
+        [MOTION_HINT_CHANNELS, s[1], s[2]],
+        (flow.kind(), flow.device()),
     )
 }
 
@@ -787,6 +910,7 @@ pub fn train(
             let vs = nn::VarStore::new(device);
             let mut cfg = ModelConfig::of(opt.preset, 0);
             cfg.decoder_image_skip |= opt.decoder_image_skip;
+            cfg.motion_hint |= opt.motion_hint;
             cfg.sky_head |= opt.sky_head > 0.0;
             let o = Oracle::new(&vs.root(), &cfg);
             (vs, o, cfg)
@@ -804,6 +928,7 @@ pub fn train(
     let mut opt = opt.clone();
     // The config holds it (the Oracle's, for a forecaster): the saved options then agree.
     opt.decoder_image_skip = cfg.decoder_image_skip;
+    opt.motion_hint = cfg.motion_hint;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
@@ -857,8 +982,14 @@ pub fn train(
         opt.flow_robust_px
     );
     anyhow::ensure!(
-        opt.wide_baseline == 0 || opt.pose_source == PoseSource::Odometry,
-        "wide_baseline needs odometry poses: the pose net is trained on neighbouring frames"
+        !opt.motion_hint || opt.pose_source == PoseSource::Odometry,
+        "motion_hint needs odometry poses: the hint is triangulated with them"
+    );
+    // The forecasters would have to read frame t's hint (and the distillation teacher frame
+    // t+k's) to start as Copy-Last; that is not built.
+    anyhow::ensure!(
+        !opt.motion_hint || opt.stage == Stage::Oracle,
+        "forecasters on a motion-hint Oracle are not supported yet"
     );
     anyhow::ensure!(
         opt.sky_prior == 0.0 || opt.pose_source == PoseSource::Odometry,
@@ -971,7 +1102,17 @@ pub fn train(
                         .collect::<Vec<_>>(),
                     device,
                 );
-                let (logit, sky) = oracle.forward_parts(&img);
+                let hint = cfg.motion_hint.then(|| {
+                    let hints: Vec<Tensor> = batch
+                        .iter()
+                        .map(|(s, t, _)| {
+                            frame_motion_hint(&seqs[*s], *t, opt.flow_noise)
+                                .unwrap_or_else(|| zero_hint(&seqs[*s].frames[*t].flow))
+                        })
+                        .collect();
+                    Tensor::stack(&hints, 0).to_device(device)
+                });
+                let (logit, sky) = oracle.forward_parts(&img, hint.as_ref());
                 let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
                 view_synthesis_loss(
                     &seqs,
@@ -1021,7 +1162,7 @@ pub fn train(
                         tch::no_grad(|| {
                             oracle
                                 .decoder
-                                .forward_parts(&rgb[cfg.window - 1], image_t, Some(None))
+                                .forward_parts(&rgb[cfg.window - 1], image_t, None, Some(None))
                                 .1
                         })
                     })
@@ -1280,4 +1421,71 @@ pub fn train_plan(
         })?;
     }
     Ok(trained)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::Frame;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    /// A drive of `n` frames with poses that turn and move a little differently each frame.
+    fn drive(n: usize) -> Sequence {
+        let frames = (0..n)
+            .map(|i| {
+                let f = i as f64;
+                Frame {
+                    stamp_ns: i as i64 * 100_000_000,
+                    image: Tensor::zeros([3, 4, 6], (Kind::Float, tch::Device::Cpu)),
+                    flow: Tensor::zeros([2, 4, 6], (Kind::Float, tch::Device::Cpu)),
+                    pose: Some(Isometry3::from_parts(
+                        Translation3::new(0.3 * f.sin(), 0.05 * f, 1.1 * f + 0.02 * f * f),
+                        UnitQuaternion::from_euler_angles(0.01 * f, 0.03 * f.cos(), -0.02 * f),
+                    )),
+                    depth_gt: None,
+                }
+            })
+            .collect();
+        Sequence {
+            name: "drive".into(),
+            frames,
+            k: Tensor::eye(3, (Kind::Float, tch::Device::Cpu)),
+            source_size: (6, 4),
+        }
+    }
+
+    #[test]
+    fn chained_neighbour_poses_are_the_pose_across_the_baseline() {
+        let seqs = [drive(12)];
+        // Past and future sources, one clamped to the target itself.
+        let batch = [(0, 5, [1, 9]), (0, 2, [0, 6]), (0, 11, [3, 11])];
+        let mut asked = Vec::new();
+        let chained = chained_poses(&batch, tch::Device::Cpu, |pairs| {
+            asked.extend_from_slice(pairs);
+            pairs
+                .iter()
+                .map(|&(si, a, b)| {
+                    assert_eq!(a.abs_diff(b), 1, "only neighbours are asked for");
+                    relative_pose(&seqs[si], a, b).unwrap()
+                })
+                .collect()
+        });
+        for (i, &(_, t, src)) in batch.iter().enumerate() {
+            for j in 0..2 {
+                let want = relative_pose(&seqs[0], src[j], t).unwrap();
+                let got = chained[j].get(i as i64);
+                let off = (got - want).abs().max().double_value(&[]);
+                assert!(off < 1e-4, "batch {i}, source {j}: off by {off}");
+            }
+        }
+        // Each pair is asked for once, though the past chains of (5, [1, 9]) and
+        // (2, [0, 6]) share (1, 2).
+        let mut unique = asked.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), asked.len());
+        assert_eq!(chain_steps(4, 4), Vec::<(usize, usize)>::new());
+        assert_eq!(chain_steps(2, 4), vec![(2, 3), (3, 4)]);
+        assert_eq!(chain_steps(6, 4), vec![(6, 5), (5, 4)]);
+    }
 }
