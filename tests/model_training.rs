@@ -77,7 +77,7 @@ fn forecaster_starts_exactly_as_copy_last() {
             .map(|f| oracle.encoder.forward(&normalise(f)))
             .collect();
         let fl: Vec<Vec<Tensor>> = flows.iter().map(|f| net.encode_flow(f)).collect();
-        let (copy_last, copy_sky) = oracle.forward_parts(&frames[3]);
+        let (copy_last, copy_sky) = oracle.forward_parts(&frames[3], None);
         let sky_t = copy_sky.as_ref().filter(|_| sky_residual);
         let out = net.forward(&rgb, &fl, (&normalise(&frames[3]), sky_t), 64, 128);
         let diff = (&out.logit - copy_last).abs().max().double_value(&[]);
@@ -130,7 +130,7 @@ fn an_oracle_grown_an_image_skip_or_a_motion_hint_starts_as_the_oracle_it_came_f
         // Once its hint weights move, the hinted Oracle reads the hint.
         if grown_cfg.motion_hint {
             tch::no_grad(|| {
-                for (name, mut v) in grown_vs.variables() {
+                for (name, v) in grown_vs.variables() {
                     if name.ends_with("fuse0.weight") {
                         let c = v.size()[1];
                         let _ = v.narrow(1, c - 2, 2).fill_(0.1);
