@@ -154,22 +154,7 @@ fn a_motion_hint_oracle_trains_and_its_forecasters_are_refused() {
     assert_eq!(oracle_json(&hinted)["config"]["motion_hint"], true);
     assert_eq!(oracle_json(&hinted)["options"]["motion_hint"], true);
     // Not built: forecasters that read frame t's hint.
-    let o = defnet()
-        .args([
-            "train",
-            "--stage",
-            "forecast",
-            "--horizons",
-            "5",
-            "--steps",
-            "1",
-        ])
-        .args(["--batch", "2", "--data"])
-        .arg(&full)
-        .arg("--out")
-        .arg(&hinted)
-        .output()
-        .unwrap();
+    let o = train_forecast(&full, &hinted, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("motion-hint"), "{err}");
     // The hint is triangulated with the odometry: a drive without /tf is refused.
@@ -477,6 +462,29 @@ fn drive_with_and_without_tf(dir: &Path, seed: u64) -> (std::path::PathBuf, std:
     (full, bag)
 }
 
+/// `defnet train --stage forecast --horizons 5 --batch 2 --steps 1` on `data`, with the Oracle
+/// in `out` and the forecaster written there.
+fn train_forecast(data: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    defnet()
+        .args([
+            "train",
+            "--stage",
+            "forecast",
+            "--horizons",
+            "5",
+            "--batch",
+            "2",
+        ])
+        .args(["--steps", "1"])
+        .args(extra)
+        .arg("--data")
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 /// `defnet train --stage oracle --batch 2` on `data` into `out`: (succeeded, stderr).
 fn train_oracle(data: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
     let o = defnet()
@@ -759,24 +767,11 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     );
     // The forecasters inherit the head and train it on frame t+k's labels.
     let forecast = |extra: &[&str]| {
-        defnet()
-            .args([
-                "train",
-                "--stage",
-                "forecast",
-                "--horizons",
-                "5",
-                "--batch",
-                "2",
-            ])
-            .args(["--steps", "1", "--pose-source", "odometry"])
-            .args(extra)
-            .arg("--data")
-            .arg(&full)
-            .arg("--out")
-            .arg(&head_only)
-            .output()
-            .unwrap()
+        train_forecast(
+            &full,
+            &head_only,
+            &[&["--pose-source", "odometry"][..], extra].concat(),
+        )
     };
     let o = forecast(&["--sky-head", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -10,12 +10,14 @@
 //! share within 25 % of the truth (d < 1.25). Moving traffic and the focus of expansion
 //! make the mean large: the network has to learn where to believe it.
 
-use anyhow::{ensure, Context, Result};
+#[path = "common/mod.rs"]
+mod common;
+
+use anyhow::Result;
+use common::{Args, FLOWS};
 use defnet_model::config::ModelConfig;
-use defnet_model::data::{dataset_bags, load_sequence_with, DepthLabels};
 use defnet_model::geometry::HINT_DEPTH_M;
 use defnet_model::train::frame_motion_hint;
-use std::path::PathBuf;
 use tch::{Kind, Tensor};
 
 /// Lower edges of the trust bands.
@@ -24,33 +26,21 @@ const BANDS: [f64; 5] = [0.0, 0.2, 0.5, 0.8, 0.95];
 const FAR_M: f64 = 80.0;
 
 fn main() -> Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
     let usage = "usage: motion_hint DATA [SPLIT (val)] [SCENES (16)]";
-    let data = PathBuf::from(args.first().context(usage)?);
-    let split = args.get(1).map_or("val", String::as_str);
-    let scenes: usize = args.get(2).map_or(Ok(16), |s| s.parse()).context(usage)?;
+    let args = Args::parse(usage)?;
+    anyhow::ensure!(args.rest.is_empty(), "{usage}");
     let cfg = ModelConfig::tiny(0);
-    let bags = dataset_bags(&data, split)?;
-    ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
-    for (name, dis) in [
-        ("exact", None),
-        ("DIS (node defaults)", Some(defnet_flow::DisOptions::NODE)),
-    ] {
+    let (h, w) = (cfg.height, cfg.width);
+    for (name, dis) in FLOWS {
         let mut px = [0f64; BANDS.len()];
         let mut err = [0f64; BANDS.len()];
         let mut close = [0f64; BANDS.len()];
         let mut frames = 0;
-        for bag in bags.iter().take(scenes) {
-            let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, dis)?;
-            let (w, h) = (i64::from(seq.source_size.0), i64::from(seq.source_size.1));
-            ensure!(
-                (w, h) == (cfg.width, cfg.height),
-                "{}: {w}x{h} bags, the ground truth must be at model size",
-                bag.display()
-            );
+        let drives = args.drives(&cfg, dis)?;
+        for seq in &drives {
             for t in 1..seq.frames.len() {
                 let (Some(hint), Some(gt)) =
-                    (frame_motion_hint(&seq, t, 0.0), &seq.frames[t].depth_gt)
+                    (frame_motion_hint(seq, t, 0.0), &seq.frames[t].depth_gt)
                 else {
                     continue;
                 };
@@ -75,8 +65,9 @@ fn main() -> Result<()> {
         }
         let total: f64 = px.iter().sum();
         println!(
-            "{name} flow, {split}, {} scenes, {frames} frames:",
-            scenes.min(bags.len())
+            "{name} flow, {}, {} scenes, {frames} frames:",
+            args.split,
+            drives.len()
         );
         println!("| trust | share of pixels < {FAR_M} m | hint AbsRel | hint d < 1.25 |");
         println!("|---|---|---|---|");

@@ -9,12 +9,15 @@
 //! `--sky-surface-parallax-px` threshold), split by the ground truth: sky (+inf) and
 //! surfaces nearer than 80 m. Prints, per threshold, the share of each under it.
 
-use anyhow::{ensure, Context, Result};
+#[path = "common/mod.rs"]
+mod common;
+
+use anyhow::{Context, Result};
+use common::{Args, FLOWS};
 use defnet_model::config::ModelConfig;
-use defnet_model::data::{dataset_bags, load_sequence_with, relative_pose, DepthLabels};
+use defnet_model::data::relative_pose;
 use defnet_model::geometry::{above_horizon, parallax};
 use defnet_model::train::SKY_MARGIN_PX;
-use std::path::PathBuf;
 use tch::{Kind, Tensor};
 
 /// Parallax thresholds, pixels between neighbouring frames.
@@ -23,36 +26,27 @@ const THRESHOLDS_PX: [f64; 8] = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0];
 const SURFACE_M: f64 = 80.0;
 
 fn main() -> Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let usage = "usage: sky_labels DATA [SPLIT (val)] [SCENES (16)] [MIN_TRAVEL_M (0.4)]";
-    let data = PathBuf::from(args.first().context(usage)?);
-    let split = args.get(1).map_or("val", String::as_str);
-    let scenes: usize = args.get(2).map_or(Ok(16), |s| s.parse()).context(usage)?;
-    let min_travel: f64 = args.get(3).map_or(Ok(0.4), |s| s.parse()).context(usage)?;
+    let args =
+        Args::parse("usage: sky_labels DATA [SPLIT (val)] [SCENES (16)] [MIN_TRAVEL_M (0.4)]")?;
+    let min_travel: f64 = args
+        .rest
+        .first()
+        .map_or(Ok(0.4), |s| s.parse())
+        .context("MIN_TRAVEL_M: metres")?;
     let cfg = ModelConfig::tiny(5);
-    let bags = dataset_bags(&data, split)?;
-    ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
-    for (name, dis) in [
-        ("exact", None),
-        ("DIS (node defaults)", Some(defnet_flow::DisOptions::NODE)),
-    ] {
+    let (h, w) = (cfg.height, cfg.width);
+    for (name, dis) in FLOWS {
         let mut sky_under = [0f64; THRESHOLDS_PX.len()];
         let mut surface_under = [0f64; THRESHOLDS_PX.len()];
         let (mut sky_px, mut surface_px, mut pairs) = (0f64, 0f64, 0usize);
-        for bag in bags.iter().take(scenes) {
-            let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, dis)?;
-            let (w, h) = (i64::from(seq.source_size.0), i64::from(seq.source_size.1));
-            ensure!(
-                (w, h) == (cfg.width, cfg.height),
-                "{}: {w}x{h} bags, the ground truth must be at model size",
-                bag.display()
-            );
+        let drives = args.drives(&cfg, dis)?;
+        for seq in &drives {
             let k = seq.k.unsqueeze(0);
             let up = above_horizon(&k, h, w, SKY_MARGIN_PX);
             for t in 0..seq.frames.len().saturating_sub(1) {
                 // The flow of frame t+1 lives on frame t's grid and points into t+1.
                 let (Some(pose), Some(gt)) =
-                    (relative_pose(&seq, t + 1, t), &seq.frames[t].depth_gt)
+                    (relative_pose(seq, t + 1, t), &seq.frames[t].depth_gt)
                 else {
                     continue;
                 };
@@ -76,9 +70,10 @@ fn main() -> Result<()> {
             }
         }
         println!(
-            "{name} flow, {split}, {} scenes, {pairs} frame pairs moving >= {min_travel} m: \
+            "{name} flow, {}, {} scenes, {pairs} frame pairs moving >= {min_travel} m: \
              {sky_px:.0} px of true sky and {surface_px:.0} px of surfaces < {SURFACE_M} m above the horizon",
-            scenes.min(bags.len())
+            args.split,
+            drives.len()
         );
         println!("| parallax under (px) | of the true sky | of the surfaces |");
         println!("|---|---|---|");
