@@ -310,15 +310,21 @@ pub fn resolve_sky_thresholds(
 }
 
 /// Writes `logit` as the sky threshold into `dir/NAME.json` (the weights stay as they are;
-/// the file is replaced whole, so a failed write leaves the old one).
+/// the file is replaced whole, so a failed write leaves the old one). Only that field
+/// changes: the rest of the JSON is written back as it was read, so a file from before a
+/// config field existed does not gain it.
 pub fn write_sky_threshold(dir: &Path, name: &str, logit: f64) -> Result<()> {
     let file = WeightSet::Folder(dir.to_path_buf()).file(name);
-    let mut c = file.checkpoint()?;
+    let c = file.checkpoint()?;
     ensure!(c.config.sky_head, "{file} has no sky head");
-    c.config.sky_threshold = logit;
     let path = dir.join(format!("{name}.{CONFIG_EXT}"));
+    let mut json: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", path.display()))?;
+    json["config"]["sky_threshold"] = serde_json::json!(logit);
     let tmp = dir.join(format!(".{name}.{CONFIG_EXT}.tmp"));
-    std::fs::write(&tmp, serde_json::to_string_pretty(&c)?)
+    std::fs::write(&tmp, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &path).with_context(|| format!("replacing {}", path.display()))?;
     Ok(())
