@@ -642,6 +642,14 @@ struct TrainArgs {
     /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     sky_prior: f64,
+    /// Odometry poses: weight of the road-plane bound (below the horizon nothing lies beyond
+    /// the flat road the camera height below a level camera: what drives ahead stands on
+    /// it); 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    road_bound: f64,
+    /// Camera height above the road, metres (the road-plane bound's).
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M)]
+    camera_height: f64,
     /// Parallax under which the sky prior takes a pixel for sky (pixels between neighbouring
     /// frames, from the input flow): above the flow's error.
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_MAX_PARALLAX_PX)]
@@ -699,6 +707,8 @@ fn train(args: TrainArgs) -> Result<()> {
         o.wide_baseline = args.wide_baseline;
         o.mask_out_of_view = args.mask_out_of_view;
         o.sky_prior = args.sky_prior;
+        o.road_bound = args.road_bound;
+        o.camera_height_m = args.camera_height;
         o.sky_max_parallax_px = args.sky_parallax_px;
         o.sky_head = args.sky_head;
         o.sky_head_only = args.sky_head_only;

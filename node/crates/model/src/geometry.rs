@@ -299,10 +299,50 @@ pub fn above_horizon(k: &Tensor, h: i64, w: i64, margin_px: f64) -> Tensor {
         .contiguous()
 }
 
+/// Depth along the optical axis (metres) at which each pixel's ray meets a flat road
+/// `camera_height_m` below a level camera, B x 1 x H x W for K B x 3 x 3 (pixels): camera
+/// height times fy over the row's distance below the horizon (row `cy`), taken `margin_px`
+/// rows lower so that pitch and roll jitter do not cut a real surface; +inf on the rows
+/// above. Nothing seen on such a ray lies beyond it while the road is flat: what stands on
+/// the road hides the road behind it.
+pub fn road_plane_depth(
+    k: &Tensor,
+    h: i64,
+    w: i64,
+    camera_height_m: f64,
+    margin_px: f64,
+) -> Tensor {
+    let b = k.size()[0];
+    let fy = k.select(1, 1).select(1, 1).view([b, 1, 1, 1]);
+    let cy = k.select(1, 1).select(1, 2).view([b, 1, 1, 1]);
+    let rows = Tensor::arange(h, (k.kind(), k.device())).view([1, 1, h, 1]);
+    let below = rows - cy - margin_px;
+    let depth = fy * camera_height_m / &below;
+    depth
+        .where_self(&below.gt(0.0), &depth.full_like(f64::INFINITY))
+        .expand([b, 1, h, w], false)
+        .contiguous()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Rotation3, Vector3};
+
+    #[test]
+    fn the_road_plane_is_where_a_ray_below_the_horizon_meets_the_ground() {
+        // fy = 10, cy = 1: row 3 lies 2 rows below the horizon, so a level camera 1.5 m up
+        // meets the road at 1.5 * 10 / 2 = 7.5 m; with a 1-row margin at 1.5 * 10 / 1 = 15 m.
+        let k = t(&[10.0, 0.0, 2.0, 0.0, 10.0, 1.0, 0.0, 0.0, 1.0], &[1, 3, 3]);
+        let d = road_plane_depth(&k, 4, 3, 1.5, 0.0);
+        assert_eq!(d.size(), [1, 1, 4, 3]);
+        assert!((d.double_value(&[0, 0, 3, 2]) - 7.5).abs() < 1e-5);
+        assert!((d.double_value(&[0, 0, 2, 0]) - 15.0).abs() < 1e-5);
+        assert!(d.double_value(&[0, 0, 1, 1]).is_infinite());
+        let m = road_plane_depth(&k, 4, 3, 1.5, 1.0);
+        assert!((m.double_value(&[0, 0, 3, 0]) - 15.0).abs() < 1e-5);
+        assert!(m.double_value(&[0, 0, 2, 0]).is_infinite());
+    }
 
     fn t(v: &[f32], shape: &[i64]) -> Tensor {
         Tensor::from_slice(v).view(shape)

@@ -242,6 +242,16 @@ pub fn far_prior(logit: &Tensor, label: &Tensor, far_logit: f64) -> Tensor {
     ((logit - far_logit).relu() * &label).sum(Kind::Float) / (label.sum(Kind::Float) + 1.0)
 }
 
+/// Pulls every pixel nearer than its `bound` (B x 1 x H x W disparity logits; -inf where
+/// there is none): the mean over the image of `max(0, bound - logit)`. Pixels already near
+/// enough feel nothing.
+pub fn near_bound(logit: &Tensor, bound: &Tensor) -> Tensor {
+    let bound = bound.detach();
+    let gap = (&bound - logit).relu();
+    gap.where_self(&bound.isfinite(), &gap.zeros_like())
+        .mean(Kind::Float)
+}
+
 /// Balanced binary cross-entropy of a sky logit (B x 1 x H x W, positive: sky): the mean of
 /// `softplus(-x)` over the `sky` pixels plus the mean of `softplus(x)` over the `surface`
 /// pixels (both 1 or 0; pixels in neither are unlabelled, a pixel in both counts twice).
@@ -419,5 +429,19 @@ mod tests {
         assert_eq!(g, vec![0.25, 0.0, 0.0, 0.25]);
         let none = far_prior(&logit, &label.zeros_like(), -1.0);
         assert_eq!(none.double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn near_bound_pulls_only_pixels_beyond_their_bound() {
+        let logit = Tensor::from_slice(&[2.0f32, -3.0, 0.0, -1.0])
+            .view([1, 1, 2, 2])
+            .set_requires_grad(true);
+        let bound = Tensor::from_slice(&[1.0f32, -1.0, f32::NEG_INFINITY, 0.5]).view([1, 1, 2, 2]);
+        let l = near_bound(&logit, &bound);
+        // Pixel 0 is nearer than its bound, pixel 2 has none: (0 + 2 + 0 + 1.5) / 4.
+        assert!((l.double_value(&[]) - 3.5 / 4.0).abs() < 1e-6);
+        l.backward();
+        let g: Vec<f32> = logit.grad().view([-1]).try_into().unwrap();
+        assert_eq!(g, vec![0.0, -0.25, 0.0, -0.25]);
     }
 }

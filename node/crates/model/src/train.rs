@@ -4,10 +4,10 @@
 
 use super::config::{ModelConfig, Preset};
 use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
-use super::geometry::{above_horizon, motion_hint, parallax, rigid_flow};
+use super::geometry::{above_horizon, motion_hint, parallax, rigid_flow, road_plane_depth};
 use super::losses::{
-    far_prior, logit_prior, pose_consistency, pyramid_photometric_loss, sky_bce, smoothness,
-    LossWeights, Views,
+    far_prior, logit_prior, near_bound, pose_consistency, pyramid_photometric_loss, sky_bce,
+    smoothness, LossWeights, Views,
 };
 use super::nets::{logit_to_depth, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH};
 use super::pose::{PoseNet, PoseNetOptions};
@@ -234,9 +234,28 @@ pub struct TrainOptions {
     /// Oracle's head.
     #[serde(default)]
     pub sky_residual: bool,
+    /// Odometry poses: weight of the road-plane bound ([`near_bound`] against
+    /// [`road_plane_depth`]): below the horizon of a level camera no depth lies beyond the
+    /// flat road [`TrainOptions::camera_height_m`] below it. Traffic driving the ego's way
+    /// looks farther than it is to the view synthesis (it recedes while the ego follows);
+    /// its wheels stand on the road, so the road behind it bounds its depth. 0: off (files
+    /// from before it).
+    #[serde(default)]
+    pub road_bound: f64,
+    /// The camera's height above the road, metres (the road-plane bound's).
+    #[serde(default = "default_camera_height_m")]
+    pub camera_height_m: f64,
     /// Continue from `NAME.safetensors` and its step count, if present.
     pub resume: bool,
 }
+
+fn default_camera_height_m() -> f64 {
+    defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M
+}
+
+/// Rows below the horizon that the road-plane bound leaves for pitch and roll jitter, pixels
+/// at model resolution (the rendered drives pitch by at most 0.0075 rad, 0.55 px at 64x128).
+pub const ROAD_MARGIN_PX: f64 = 1.0;
 
 fn topic_flow() -> FlowSource {
     FlowSource::Topic
@@ -343,6 +362,8 @@ impl TrainOptions {
             sky_head_only: false,
             sky_surface_parallax_px: DEFAULT_SKY_SURFACE_PARALLAX_PX,
             sky_residual: false,
+            road_bound: 0.0,
+            camera_height_m: default_camera_height_m(),
             resume: false,
         }
     }
@@ -636,6 +657,11 @@ fn view_synthesis_loss(
         .map_or(0.0, |d| depth_to_logit(d, cfg.min_depth, cfg.max_depth));
     let reg = logit_prior(logit, prior, opt.prior_automask.then_some(&mask)) * opt.prior_weight;
     let mut loss = &photo + &smooth * opt.weights.smoothness + reg;
+    if opt.road_bound > 0.0 && !opt.sky_head_only {
+        let (h, w) = (logit.size()[2], logit.size()[3]);
+        let road = road_plane_depth(&k, h, w, opt.camera_height_m, ROAD_MARGIN_PX);
+        loss += near_bound(logit, &depth_logit_bound(&road, cfg)) * opt.road_bound;
+    }
     if let Some(pc) = pc {
         loss += pc * opt.weights.pose_consistency;
     }
@@ -768,6 +794,18 @@ pub fn depth_to_logit(depth: f64, min_depth: f64, max_depth: f64) -> f64 {
     let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
     let s = ((1.0 / depth - min_disp) / (max_disp - min_disp)).clamp(1e-6, 1.0 - 1e-6);
     (s / (1.0 - s)).ln()
+}
+
+/// [`depth_to_logit`] of a depth map, -inf where the depth lies at or beyond `max_depth`
+/// (no bound there).
+fn depth_logit_bound(depth: &Tensor, cfg: &ModelConfig) -> Tensor {
+    let (min_disp, max_disp) = (1.0 / cfg.max_depth, 1.0 / cfg.min_depth);
+    let s = ((depth.reciprocal() - min_disp) / (max_disp - min_disp)).clamp(1e-6, 1.0 - 1e-6);
+    let logit = s.logit(None::<f64>);
+    logit.where_self(
+        &depth.lt(cfg.max_depth),
+        &logit.full_like(f64::NEG_INFINITY),
+    )
 }
 
 /// `depth` (B x 1 x H x W) divided by each image's geometric mean, differentiated through,
@@ -990,6 +1028,15 @@ pub fn train(
     anyhow::ensure!(
         !opt.motion_hint || opt.stage == Stage::Oracle,
         "forecasters on a motion-hint Oracle are not supported yet"
+    );
+    anyhow::ensure!(
+        opt.road_bound == 0.0 || opt.pose_source == PoseSource::Odometry,
+        "road_bound needs odometry poses: the road plane lies in metres below the camera"
+    );
+    anyhow::ensure!(
+        opt.camera_height_m > 0.0 && opt.camera_height_m.is_finite(),
+        "camera_height_m must be positive metres, got {}",
+        opt.camera_height_m
     );
     anyhow::ensure!(
         opt.sky_prior == 0.0 || opt.pose_source == PoseSource::Odometry,
@@ -1487,5 +1534,23 @@ mod tests {
         assert_eq!(chain_steps(4, 4), Vec::<(usize, usize)>::new());
         assert_eq!(chain_steps(2, 4), vec![(2, 3), (3, 4)]);
         assert_eq!(chain_steps(6, 4), vec![(6, 5), (5, 4)]);
+    }
+
+    #[test]
+    fn the_road_bound_is_the_depths_logit_and_none_beyond_the_range() {
+        let cfg = ModelConfig::tiny(0);
+        let depth = Tensor::from_slice(&[5.0f32, 40.0, cfg.max_depth as f32, f32::INFINITY])
+            .view([1, 1, 2, 2]);
+        let b = depth_logit_bound(&depth, &cfg);
+        for (i, d) in [5.0, 40.0].iter().enumerate() {
+            let want = depth_to_logit(*d, cfg.min_depth, cfg.max_depth);
+            let got = b.double_value(&[0, 0, 0, i as i64]);
+            assert!((got - want).abs() < 1e-4, "{d} m: {got} against {want}");
+        }
+        assert_eq!(b.double_value(&[0, 0, 1, 0]), f64::NEG_INFINITY);
+        assert_eq!(b.double_value(&[0, 0, 1, 1]), f64::NEG_INFINITY);
+        // Back through the sigmoid the bound is the depth it came from.
+        let back = logit_to_depth(&b.narrow(2, 0, 1), cfg.min_depth, cfg.max_depth);
+        assert!((back.double_value(&[0, 0, 0, 1]) - 40.0).abs() < 1e-2);
     }
 }

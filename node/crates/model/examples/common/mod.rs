@@ -7,6 +7,7 @@ use defnet_model::data::{dataset_bags, load_sequence_with, DepthLabels, Sequence
 use std::path::PathBuf;
 
 /// The flows the examples compare: the bags' exact flow and the node's built-in DIS.
+#[allow(dead_code)] // not every example compares flows
 pub const FLOWS: [(&str, Option<DisOptions>); 2] = [
     ("exact", None),
     ("DIS (node defaults)", Some(DisOptions::NODE)),
