@@ -21,7 +21,7 @@ mod common;
 use anyhow::{Context, Result};
 use common::Args;
 use defnet_model::data::{relative_pose, Sequence};
-use defnet_model::geometry::{inverse_warp, rigid_flow};
+use defnet_model::geometry::{inverse_warp, rigid_flow, road_plane_depth};
 use defnet_model::losses::{min_reprojection, LossWeights};
 use defnet_model::nets::logit_to_depth;
 use defnet_model::train::load_oracle;
@@ -59,6 +59,13 @@ fn objective(seq: &Sequence, t: usize, depth: &Tensor, w: &LossWeights) -> Optio
         Some(min_reprojection(&target, &warped, &images, w, true, None).0)
     };
     Some(term([t - 1, t + 1])? + term([t - WIDE, t + WIDE])?)
+}
+
+/// The sum of `x` over the pixels where `mask` (bool) holds.
+fn masked_sum(x: &Tensor, mask: &Tensor) -> f64 {
+    x.where_self(mask, &x.zeros_like())
+        .sum(Kind::Double)
+        .double_value(&[])
 }
 
 fn main() -> Result<()> {
@@ -121,22 +128,13 @@ fn main() -> Result<()> {
                 .sqrt()
                 .gt(MOVES_PX);
             let d = &e_truth - &e_oracle;
-            let rel = (&depth.clamp_max(FAR_M) - &gt).abs() / &gt;
-            let rel = rel.where_self(&valid, &rel.zeros_like());
-            total_error += rel.sum(Kind::Double).double_value(&[]);
+            let abs_rel = |d: &Tensor| (d.clamp_max(FAR_M) - &gt).abs() / &gt;
+            let rel = abs_rel(&depth);
+            total_error += masked_sum(&rel, &valid);
             // What the ground plane bounds: below the horizon nothing lies beyond the road.
-            let (fy, cy) = (seq.k.double_value(&[1, 1]), seq.k.double_value(&[1, 2]));
-            let rows = Tensor::arange(h, (Kind::Float, tch::Device::Cpu)).view([1, 1, h, 1]);
-            let below = (&rows - cy).clamp_min(0.0);
-            let ground = (below.reciprocal() * (CAMERA_HEIGHT_M * fy))
-                .clamp_max(cfg.max_depth)
-                .expand([1, 1, h, w], false);
-            let bounded = depth.minimum(&(&ground * (1.0 + GROUND_MARGIN)));
-            let rel_bounded = (&bounded.clamp_max(FAR_M) - &gt).abs() / &gt;
-            bounded_error += rel_bounded
-                .where_self(&valid, &rel_bounded.zeros_like())
-                .sum(Kind::Double)
-                .double_value(&[]);
+            let road = road_plane_depth(&k, h, w, CAMERA_HEIGHT_M, 0.0);
+            let bounded = depth.minimum(&(road * (1.0 + GROUND_MARGIN)));
+            bounded_error += masked_sum(&abs_rel(&bounded), &valid);
             // Where the moving pixels' error lies: too near or too far.
             let mw = is_wrong.logical_and(&moves);
             let nearer = depth.lt_tensor(&truth);
@@ -147,10 +145,7 @@ fn main() -> Result<()> {
             .iter()
             .enumerate()
             {
-                direction[i] += rel
-                    .where_self(o, &rel.zeros_like())
-                    .sum(Kind::Double)
-                    .double_value(&[]);
+                direction[i] += masked_sum(&rel, o);
             }
             for (class, sel) in [
                 (0, is_wrong.logical_and(&moves.logical_not())),
@@ -160,10 +155,7 @@ fn main() -> Result<()> {
                 for (i, o) in outcomes.iter().enumerate() {
                     let o = o.logical_and(&sel);
                     counts[class][i] += o.sum(Kind::Double).double_value(&[]);
-                    errors[class][i] += rel
-                        .where_self(&o, &rel.zeros_like())
-                        .sum(Kind::Double)
-                        .double_value(&[]);
+                    errors[class][i] += masked_sum(&rel, &o);
                 }
             }
         }
