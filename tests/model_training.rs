@@ -695,6 +695,48 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
 }
 
 #[test]
+fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
+    let first = |out: &Path| -> (f64, f64) {
+        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
+        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+        (
+            line["loss"].as_f64().unwrap(),
+            line["photometric"].as_f64().unwrap(),
+        )
+    };
+    // The same seed draws the same first batch; from scratch the depth starts at the prior,
+    // beyond the road a few metres ahead in the bottom rows, so the bound has something to
+    // pull.
+    let args = ["--steps", "1", "--seed", "3", "--pose-source", "odometry"];
+    let base = dir.path().join("base");
+    let (ok, err) = train_oracle(&full, &base, &args);
+    assert!(ok, "{err}");
+    let bound = dir.path().join("bound");
+    let (ok, err) = train_oracle(&full, &bound, &[&args[..], &["--road-bound", "1"]].concat());
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&bound)["options"]["road_bound"], 1.0);
+    assert_eq!(oracle_json(&base)["options"]["road_bound"], 0.0);
+    let ((lb, pb), (lr, pr)) = (first(&base), first(&bound));
+    assert!(
+        (pb - pr).abs() <= 1e-9 * pb,
+        "photometric {pb} against {pr}"
+    );
+    assert!(
+        lr > lb + 1e-3,
+        "loss without {lb}, with the road bound {lr}"
+    );
+    // The plane is in metres: learned poses (up to scale) are refused.
+    let (ok, err) = train_oracle(
+        &bag,
+        &dir.path().join("learned"),
+        &["--steps", "1", "--road-bound", "1"],
+    );
+    assert!(!ok && err.contains("road_bound"), "{err}");
+}
+
+#[test]
 fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);

@@ -946,60 +946,87 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
         .spawn()
         .unwrap();
     let _kill_stranger = KillOnPanic(stranger.id());
-    let probe_log = dir.path().join("probe.log");
-    let mut probe = ns
-        .command(env!("CARGO_BIN_EXE_defnet"))
-        .args([
-            "probe", "--source", "dds", "--k", "5", "--json", "--count", "5",
-        ])
-        .args(["--timeout", "90", "--params", params.to_str().unwrap()])
-        .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/probe")
-        .stdout(Stdio::piped())
-        // A file, not a pipe: RustDDS logs every refused packet, and an unread pipe that
-        // fills up blocks the probe.
-        .stderr(std::fs::File::create(&probe_log).unwrap())
-        .spawn()
-        .unwrap();
-    let _kill_probe = KillOnPanic(probe.id());
-    let played = ns
-        .command(env!("CARGO_BIN_EXE_defnet"))
-        .current_dir(repo())
-        .args(["play", "bags/sample", "--params", params.to_str().unwrap()])
-        .args(["--rate", "0.5", "--wait", "30"])
-        .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/play")
-        .output()
-        .unwrap();
-    assert!(
-        played.status.success(),
-        "{}",
-        String::from_utf8_lossy(&played.stderr)
-    );
-    let probed = {
+    // One exchange: a secured probe waiting for 5 forecasts while a secured play feeds the
+    // node; (the probe's exit, its output, its log).
+    let exchange = |attempt: usize| {
+        let probe_log = dir.path().join(format!("probe{attempt}.log"));
+        let mut probe = ns
+            .command(env!("CARGO_BIN_EXE_defnet"))
+            .args([
+                "probe", "--source", "dds", "--k", "5", "--json", "--count", "5",
+            ])
+            .args(["--timeout", "90", "--params", params.to_str().unwrap()])
+            .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/probe")
+            .stdout(Stdio::piped())
+            // A file, not a pipe: RustDDS logs every refused packet, and an unread pipe that
+            // fills up blocks the probe.
+            .stderr(std::fs::File::create(&probe_log).unwrap())
+            .spawn()
+            .unwrap();
+        let _kill_probe = KillOnPanic(probe.id());
+        let played = ns
+            .command(env!("CARGO_BIN_EXE_defnet"))
+            .current_dir(repo())
+            .args(["play", "bags/sample", "--params", params.to_str().unwrap()])
+            .args(["--rate", "0.5", "--wait", "30"])
+            .env("ROS_SECURITY_ENCLAVE_OVERRIDE", "/play")
+            .output()
+            .unwrap();
+        assert!(
+            played.status.success(),
+            "{}",
+            String::from_utf8_lossy(&played.stderr)
+        );
         let status = wait_exit_or_kill(&mut probe, Duration::from_secs(90));
         let mut s = String::new();
         probe.stdout.take().unwrap().read_to_string(&mut s).unwrap();
-        (status, s)
+        (status, s, probe_log)
+    };
+    let complete = |p: &(Option<std::process::ExitStatus>, String, std::path::PathBuf)| {
+        p.0.is_some_and(|s| s.success()) && p.1.lines().count() == 5
     };
     let tail = |path: &std::path::Path| {
         let text = std::fs::read_to_string(path).unwrap_or_default();
         let lines: Vec<&str> = text.lines().filter(|l| !l.contains("INFO")).collect();
         lines[lines.len().saturating_sub(20)..].join("\n")
     };
-    assert!(
-        probed.0.is_some_and(|s| s.success()),
-        "probe {:?}\nnode log:\n{}\nprobe log:\n{}",
-        probed.0,
-        tail(&log),
-        tail(&probe_log)
-    );
-    assert_eq!(
-        probed.1.lines().count(),
-        5,
-        "{}\nnode log:\n{}\nprobe log:\n{}",
-        probed.1,
-        tail(&log),
-        tail(&probe_log)
-    );
+    let mut probed = exchange(1);
+    let mut plays = 1;
+    if !complete(&probed) {
+        // Under heavy CPU load (about 1 run in 10 on 2 cores, CI included) a secured handshake
+        // of RustDDS 0.15.1 can end with no data flowing between two participants: their
+        // endpoints match and nothing is ever delivered. New participants get a new handshake.
+        eprintln!(
+            "secured probe printed {} of 5 forecasts; a new probe and play once more\nnode \
+             log:\n{}\nprobe log:\n{}",
+            probed.1.lines().count(),
+            tail(&log),
+            tail(&probed.2)
+        );
+        probed = exchange(2);
+        plays = 2;
+    }
+    if !complete(&probed) {
+        // Say which hop broke: the node's own count of frames in and forecasts out.
+        let node_log = stop_node(&mut node, &log);
+        let counts = last_diagnostics(&rec);
+        panic!(
+            "probe {:?} printed {} of 5 forecasts:\n{}\nnode: frames_in {:?}, forecasts_out \
+             {:?}\nnode log:\n{}\nits last errors:\n{}\nprobe log:\n{}",
+            probed.0,
+            probed.1.lines().count(),
+            probed.1,
+            counts.get("frames_in"),
+            counts.get("forecasts_out"),
+            node_log
+                .lines()
+                .filter(|l| !l.contains("rustdds"))
+                .collect::<Vec<_>>()
+                .join("\n"),
+            tail(&log),
+            tail(&probed.2)
+        );
+    }
     let stranger = stranger.wait_with_output().unwrap();
     assert_eq!(
         String::from_utf8_lossy(&stranger.stdout).lines().count(),
@@ -1009,9 +1036,9 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
     let node_log = stop_node(&mut node, &log);
     assert!(node_log.contains("DDS security on"), "{node_log}");
     let d = last_diagnostics(&rec);
-    // Only play's frames (70 at most): none of the Cyclone peer's 70 reached the node.
+    // Only play's frames (70 a play at most): none of the Cyclone peer's 70 reached the node.
     let frames: i64 = d["frames_in"].parse().unwrap();
-    assert!((60..=70).contains(&frames), "{d:?}\n{node_log}");
+    assert!((60..=70 * plays).contains(&frames), "{d:?}\n{node_log}");
 
     // A keystore whose certificate is from another CA, or expired, stops the node at start.
     for f in ["enclaves/defnet/cert.pem", "enclaves/defnet/key.pem"] {
