@@ -501,6 +501,16 @@ fn train_oracle(data: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
     )
 }
 
+/// (loss, photometric term) of the first step in the Oracle's training log in `dir`.
+fn first_step(dir: &Path) -> (f64, f64) {
+    let log = std::fs::read_to_string(dir.join("oracle.log.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    (
+        line["loss"].as_f64().unwrap(),
+        line["photometric"].as_f64().unwrap(),
+    )
+}
+
 /// The JSON saved beside the Oracle in `dir`.
 fn oracle_json(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("oracle.json")).unwrap()).unwrap()
@@ -586,11 +596,7 @@ fn fine_tuning_starts_from_the_init_weights() {
 fn a_wide_baseline_and_the_out_of_view_mask_change_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
-    let first_photometric = |out: &Path| -> f64 {
-        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
-        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
-        line["photometric"].as_f64().unwrap()
-    };
+    let first_photometric = |out: &Path| first_step(out).1;
     // The same seed draws the same first batch: the wide term adds its own error to it.
     let odometry = ["--steps", "1", "--seed", "3", "--pose-source", "odometry"];
     let base = dir.path().join("base");
@@ -661,14 +667,6 @@ const SKY_RUN: [&str; 6] = [
 fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
-    let first = |out: &Path| -> (f64, f64) {
-        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
-        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
-        (
-            line["loss"].as_f64().unwrap(),
-            line["photometric"].as_f64().unwrap(),
-        )
-    };
     // The same seed draws the same first batch; from scratch the sky starts near, above
     // the far end, so the prior has something to push.
     let args = [&["--steps", "1"][..], &SKY_RUN].concat();
@@ -680,7 +678,7 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
     assert!(ok, "{err}");
     assert_eq!(oracle_json(&sky)["options"]["sky_prior"], 0.1);
     assert_eq!(oracle_json(&base)["options"]["sky_prior"], 0.0);
-    let ((lb, pb), (ls, ps)) = (first(&base), first(&sky));
+    let ((lb, pb), (ls, ps)) = (first_step(&base), first_step(&sky));
     assert!(
         (pb - ps).abs() <= 1e-9 * pb,
         "photometric {pb} against {ps}"
@@ -698,14 +696,6 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
 fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
-    let first = |out: &Path| -> (f64, f64) {
-        let log = std::fs::read_to_string(out.join("oracle.log.jsonl")).unwrap();
-        let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
-        (
-            line["loss"].as_f64().unwrap(),
-            line["photometric"].as_f64().unwrap(),
-        )
-    };
     // The same seed draws the same first batch; from scratch the depth starts at the prior,
     // beyond the road a few metres ahead in the bottom rows, so the bound has something to
     // pull.
@@ -718,7 +708,7 @@ fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
     assert!(ok, "{err}");
     assert_eq!(oracle_json(&bound)["options"]["road_bound"], 1.0);
     assert_eq!(oracle_json(&base)["options"]["road_bound"], 0.0);
-    let ((lb, pb), (lr, pr)) = (first(&base), first(&bound));
+    let ((lb, pb), (lr, pr)) = (first_step(&base), first_step(&bound));
     assert!(
         (pb - pr).abs() <= 1e-9 * pb,
         "photometric {pb} against {pr}"
