@@ -993,9 +993,9 @@ fn secured_play_node_and_probe_talk_while_an_unsecured_cyclone_peer_gets_nothing
     let mut probed = exchange(1);
     let mut plays = 1;
     if !complete(&probed) {
-        // Under heavy CPU load (about 1 run in 10 on 2 cores, CI included) a secured handshake
-        // of RustDDS 0.15.1 can end with no data flowing between two participants: their
-        // endpoints match and nothing is ever delivered. New participants get a new handshake.
+        // A secured handshake of RustDDS 0.15.1 can end with no data flowing between two
+        // participants: their endpoints match and nothing is ever delivered (once in CI, 2 of
+        // 17 runs here; see README, "DDS Security"). New participants get a new handshake.
         eprintln!(
             "secured probe printed {} of 5 forecasts; a new probe and play once more\nnode \
              log:\n{}\nprobe log:\n{}",
