@@ -18,6 +18,7 @@ pub struct Args {
     pub data: PathBuf,
     pub split: String,
     pub scenes: usize,
+    #[allow(dead_code)] // not every example takes arguments of its own
     pub rest: Vec<String>,
 }
 
