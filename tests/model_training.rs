@@ -267,6 +267,9 @@ fn train_without_depth_labels_then_eval() {
         .unwrap();
     assert!(gt_copy > 0.0 && gt_copy.is_finite(), "{gt_copy}");
     assert!(doc["planner"]["k5/defnet"]["forecasts"].as_u64().unwrap() > 0);
+    // The planner's view says which corridor it used: the default one here.
+    assert_eq!(doc["corridor"]["min_obstacle_height_m"], 0.3);
+    assert_eq!(doc["corridor"]["min_pixels"], 4);
 }
 
 /// The shipped default weights beat Copy-Last on the bundled drive at both horizons, in

@@ -29,6 +29,13 @@ pub enum PlanningError {
 /// node's `camera_height_m` scale, learned-pose evaluation).
 pub const DEFAULT_CAMERA_HEIGHT_M: f64 = 1.65;
 
+/// Points lower than this above the road are road, not obstacles, metres (the default
+/// corridor's kerb; costmap_2d's `min_obstacle_height`).
+pub const DEFAULT_MIN_OBSTACLE_HEIGHT_M: f64 = 0.3;
+
+/// Fewest pixels that make an obstacle in the default corridor.
+pub const DEFAULT_MIN_OBSTACLE_PIXELS: usize = 4;
+
 /// The volume ahead of the vehicle that must stay clear.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Corridor {
@@ -51,10 +58,10 @@ impl Default for Corridor {
         Corridor {
             width_m: 2.0,
             camera_height_m: DEFAULT_CAMERA_HEIGHT_M,
-            min_height_m: 0.3,
+            min_height_m: DEFAULT_MIN_OBSTACLE_HEIGHT_M,
             max_height_m: 2.5,
             max_range_m: 80.0,
-            min_pixels: 4,
+            min_pixels: DEFAULT_MIN_OBSTACLE_PIXELS,
         }
     }
 }

@@ -234,9 +234,8 @@ struct ProbeArgs {
     /// shipped live.yaml).
     #[arg(long)]
     params: Option<PathBuf>,
-    /// Corridor width, metres.
-    #[arg(long, default_value_t = 2.0)]
-    corridor_width: f64,
+    #[command(flatten)]
+    corridor: CorridorArgs,
     /// Camera height above the ground, metres.
     #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M)]
     camera_height: f64,
@@ -251,13 +250,36 @@ struct ProbeArgs {
     json: bool,
 }
 
+/// The planner's corridor (`planning::Corridor`), as `probe` and `eval` take it.
+#[derive(Args)]
+struct CorridorArgs {
+    /// Corridor width, metres.
+    #[arg(long, default_value_t = 2.0)]
+    corridor_width: f64,
+    /// Points lower than this above the road are road, not obstacles, metres.
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_MIN_OBSTACLE_HEIGHT_M)]
+    min_obstacle_height: f64,
+    /// Fewest pixels that make an obstacle.
+    #[arg(long, default_value_t = defnet_msgs::planning::DEFAULT_MIN_OBSTACLE_PIXELS)]
+    min_obstacle_pixels: usize,
+}
+
+impl CorridorArgs {
+    /// The corridor for a camera `camera_height_m` above the road.
+    fn corridor(&self, camera_height_m: f64) -> defnet_msgs::planning::Corridor {
+        defnet_msgs::planning::Corridor {
+            width_m: self.corridor_width,
+            camera_height_m,
+            min_height_m: self.min_obstacle_height,
+            min_pixels: self.min_obstacle_pixels,
+            ..Default::default()
+        }
+    }
+}
+
 fn probe(args: ProbeArgs) -> Result<()> {
     let params = load_params(args.params.as_deref(), shipped::LIVE)?;
-    let corridor = defnet_msgs::planning::Corridor {
-        width_m: args.corridor_width,
-        camera_height_m: args.camera_height,
-        ..Default::default()
-    };
+    let corridor = args.corridor.corridor(args.camera_height);
     let json = args.json;
     let n = defnet_node::probe::probe(
         args.source,
@@ -467,6 +489,9 @@ struct EvalArgs {
     /// set-sky-threshold`.
     #[arg(long, value_name = "[NAME=]LOGIT")]
     sky_threshold: Vec<defnet_model::weights::SkyThreshold>,
+    /// The planner's view's corridor (its camera height is `--camera-height`).
+    #[command(flatten)]
+    corridor: CorridorArgs,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -482,6 +507,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             camera_height: args.camera_height,
             sky_thresholds: &args.sky_threshold,
             viz: args.viz.as_deref(),
+            corridor: args.corridor.corridor(args.camera_height),
         },
     )?;
     println!(

@@ -9,13 +9,20 @@
 //! smoothed over a square of `r` pixels (then scaled back to unit variance), so that a
 //! patch errs together as a network's depth does. The sky stays +inf and nothing moves: only
 //! the size of the per-pixel error is measured, not the forecasting.
+//!
+//! A second table asks whether another corridor (a higher kerb, more pixels to make an
+//! obstacle) would tolerate the noise, and what it costs: how often that corridor on the
+//! true depth still finds the default corridor's obstacle (within 15 %), and how often it
+//! places it farther (an obstacle it misses).
 
 #[path = "common/mod.rs"]
 mod common;
 
 use anyhow::Result;
 use common::Args;
+use defnet_model::data::Sequence;
 use defnet_model::eval::PlannerView;
+use defnet_msgs::planning::{Corridor, DepthView};
 use tch::{Kind, Tensor};
 
 /// Scored depth range, metres (the evaluation's).
@@ -24,55 +31,125 @@ const FAR_M: f32 = 80.0;
 const SIGMAS: [f64; 6] = [0.02, 0.05, 0.1, 0.15, 0.2, 0.3];
 /// Side of the square the noise is smoothed over, pixels (1: independent per pixel).
 const PATCHES: [i64; 3] = [1, 5, 11];
+/// The corridors of the second table: (kerb height in metres, pixels that make an obstacle).
+const CORRIDORS: [(f64, usize); 6] = [
+    (0.3, 4),
+    (0.3, 16),
+    (0.5, 4),
+    (0.5, 16),
+    (0.8, 4),
+    (0.8, 16),
+];
+/// The noise of the second table: (patch, sigma).
+const HARD: [(i64, f64); 3] = [(1, 0.1), (11, 0.1), (11, 0.15)];
 
 fn main() -> Result<()> {
     let args = Args::parse("usage: planner_noise DATA [SPLIT] [SCENES]")?;
     let cfg = defnet_model::config::ModelConfig::tiny(0);
     let drives = args.drives(&cfg, None)?;
-    tch::manual_seed(0);
+    let default = Corridor::default();
     println!("| noise patch (px) | sigma | AbsRel | forecasts | within 15 % | phantoms (< half) |");
     println!("|---|---|---|---|---|---|");
     for patch in PATCHES {
         for sigma in SIGMAS {
-            let mut view = PlannerView::default();
-            let (mut err, mut n) = (0.0f64, 0usize);
-            for seq in &drives {
-                let size = seq.source_size;
-                let k = Vec::<f64>::try_from(seq.k.to_kind(Kind::Double).flatten(0, -1))?;
-                let intr = [k[0], k[4], k[2], k[5]];
-                for f in &seq.frames {
-                    let Some(gt) = &f.depth_gt else { continue };
-                    let noise = unit_noise(patch, (size.1 as i64, size.0 as i64));
-                    let pred: Vec<f32> = gt
-                        .iter()
-                        .zip(&noise)
-                        .map(|(&g, &e)| {
-                            if g.is_finite() && g < FAR_M {
-                                g * (sigma * f64::from(e)).exp() as f32
-                            } else {
-                                g
-                            }
-                        })
-                        .collect();
-                    for (&g, &p) in gt.iter().zip(&pred) {
-                        if g.is_finite() && g > 1e-3 && g < FAR_M {
-                            err += f64::from((p.min(FAR_M) - g).abs() / g);
-                            n += 1;
-                        }
-                    }
-                    view.add(gt, &pred, size, intr);
-                }
-            }
+            let (view, abs_rel) = score(&drives, &default, patch, sigma)?;
             println!(
-                "| {patch} | {sigma} | {:.3} | {} | {:.3} | {} |",
-                err / n.max(1) as f64,
+                "| {patch} | {sigma} | {abs_rel:.3} | {} | {:.3} | {} |",
                 view.forecasts,
                 view.within_fraction(),
                 view.phantoms
             );
         }
     }
+    println!();
+    print!("| kerb (m) | pixels | truth: the default's obstacle within 15 % / farther |");
+    for (patch, sigma) in HARD {
+        print!(" {sigma}, {patch} px: within 15 % / phantoms |");
+    }
+    println!("\n|---|---|---|{}", "---|".repeat(HARD.len()));
+    for (kerb, pixels) in CORRIDORS {
+        let c = Corridor {
+            min_height_m: kerb,
+            min_pixels: pixels,
+            ..default
+        };
+        let (same, farther) = against_default(&drives, &c)?;
+        print!("| {kerb} | {pixels} | {same:.3} / {farther:.3} |");
+        for (patch, sigma) in HARD {
+            let (view, _) = score(&drives, &c, patch, sigma)?;
+            print!(" {:.3} / {} |", view.within_fraction(), view.phantoms);
+        }
+        println!();
+    }
     Ok(())
+}
+
+/// Intrinsics `[fx, fy, cx, cy]` of a drive.
+fn intrinsics(seq: &Sequence) -> Result<[f64; 4]> {
+    let k = Vec::<f64>::try_from(seq.k.to_kind(Kind::Double).flatten(0, -1))?;
+    Ok([k[0], k[4], k[2], k[5]])
+}
+
+/// The planner's view in corridor `c` of the true depth times noise of `sigma` smoothed over
+/// `patch` px, against the true depth, and the noisy depth's AbsRel (seeded per call, so every
+/// corridor sees the same noise).
+fn score(drives: &[Sequence], c: &Corridor, patch: i64, sigma: f64) -> Result<(PlannerView, f64)> {
+    tch::manual_seed(0);
+    let mut view = PlannerView::default();
+    let (mut err, mut n) = (0.0f64, 0usize);
+    for seq in drives {
+        let size = seq.source_size;
+        let intr = intrinsics(seq)?;
+        for f in &seq.frames {
+            let Some(gt) = &f.depth_gt else { continue };
+            let noise = unit_noise(patch, (i64::from(size.1), i64::from(size.0)));
+            let pred: Vec<f32> = gt
+                .iter()
+                .zip(&noise)
+                .map(|(&g, &e)| {
+                    if g.is_finite() && g < FAR_M {
+                        g * (sigma * f64::from(e)).exp() as f32
+                    } else {
+                        g
+                    }
+                })
+                .collect();
+            for (&g, &p) in gt.iter().zip(&pred) {
+                if g.is_finite() && g > 1e-3 && g < FAR_M {
+                    err += f64::from((p.min(FAR_M) - g).abs() / g);
+                    n += 1;
+                }
+            }
+            view.add_in(c, gt, &pred, size, intr);
+        }
+    }
+    Ok((view, err / n.max(1) as f64))
+}
+
+/// On the true depth: how often corridor `c` finds the default corridor's obstacle within
+/// 15 %, and how often farther than that (a clear corridor counts as its range).
+fn against_default(drives: &[Sequence], c: &Corridor) -> Result<(f64, f64)> {
+    let default = Corridor::default();
+    let (mut same, mut farther, mut n) = (0usize, 0usize, 0usize);
+    for seq in drives {
+        let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+        let intr = intrinsics(seq)?;
+        for f in &seq.frames {
+            let Some(gt) = &f.depth_gt else { continue };
+            let view = DepthView::new(gt, w, h, intr)?;
+            let a = view
+                .nearest_obstacle(&default)?
+                .unwrap_or(default.max_range_m);
+            let b = view.nearest_obstacle(c)?.unwrap_or(c.max_range_m);
+            same += usize::from((b - a).abs() <= 0.15 * a);
+            farther += usize::from(b > 1.15 * a);
+            n += 1;
+        }
+    }
+    Ok((
+        same as f64 / n.max(1) as f64,
+        farther as f64 / n.max(1) as f64,
+    ))
 }
 
 /// Unit-variance noise of `size` (rows, columns), smoothed over `patch` x `patch` pixels.

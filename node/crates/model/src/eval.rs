@@ -12,6 +12,7 @@ use super::scale::camera_height_scale;
 use super::train::{frame_motion_hint, load_checkpoint, load_oracle, PoseSource};
 use crate::weights::{resolve_sky_thresholds, SkyThreshold, WeightFile};
 use anyhow::Result;
+use defnet_msgs::planning::Corridor;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -352,6 +353,8 @@ pub struct Evaluation {
     pub breakdown: BTreeMap<(String, String), ErrorBreakdown>,
     /// The sky threshold (logit) each network with a sky head was evaluated at, by name.
     pub sky_thresholds: BTreeMap<String, f64>,
+    /// The planner's view's corridor.
+    pub corridor: Corridor,
 }
 
 impl Evaluation {
@@ -361,7 +364,7 @@ impl Evaluation {
         [
             markdown(&self.table),
             scene_markdown(&self.scenes),
-            planner_markdown(&self.planner),
+            planner_markdown(&self.planner, &self.corridor),
             breakdown_markdown(&self.breakdown),
         ]
         .concat()
@@ -384,6 +387,14 @@ impl Evaluation {
             "scenes": scenes,
             "planner": planner,
             "sky_thresholds": self.sky_thresholds,
+            "corridor": {
+                "width_m": self.corridor.width_m,
+                "camera_height_m": self.corridor.camera_height_m,
+                "min_obstacle_height_m": self.corridor.min_height_m,
+                "max_obstacle_height_m": self.corridor.max_height_m,
+                "max_range_m": self.corridor.max_range_m,
+                "min_pixels": self.corridor.min_pixels,
+            },
         })
     }
 }
@@ -508,16 +519,33 @@ pub struct MissCause {
 
 impl PlannerView {
     /// Compares one forecast `pred` with the true depth `gt` (both at `size`, intrinsics
-    /// `intr` of that size, metres).
+    /// `intr` of that size, metres) in the default corridor.
     pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
-        let c = defnet_msgs::planning::Corridor::default();
+        self.add_in(
+            &defnet_msgs::planning::Corridor::default(),
+            gt,
+            pred,
+            size,
+            intr,
+        );
+    }
+
+    /// [`Self::add`] in corridor `c` (the same for the forecast and the truth).
+    pub fn add_in(
+        &mut self,
+        c: &defnet_msgs::planning::Corridor,
+        gt: &[f32],
+        pred: &[f32],
+        size: (u32, u32),
+        intr: [f64; 4],
+    ) {
         let (w, h) = (size.0 as usize, size.1 as usize);
         let n = c.min_pixels.max(1);
         let dist = |points: &[(usize, f64)]| points.get(n - 1).map_or(c.max_range_m, |p| p.1);
         // Sizes and intrinsics come from the bag's own camera_info: an error here is a bag
         // that evaluation should not score.
         let obstacle = |d: &[f32]| {
-            defnet_msgs::planning::DepthView::new(d, w, h, intr).and_then(|v| v.obstacle_points(&c))
+            defnet_msgs::planning::DepthView::new(d, w, h, intr).and_then(|v| v.obstacle_points(c))
         };
         let (Ok(truth), Ok(forecast)) = (obstacle(gt), obstacle(pred)) else {
             return;
@@ -529,7 +557,7 @@ impl PlannerView {
         self.farther += usize::from(p > 1.15 * t);
         if p < 0.85 * t {
             self.nearer += 1;
-            self.nearer_from.add(gt, &forecast, w, intr, &c);
+            self.nearer_from.add(gt, &forecast, w, intr, c);
         }
         // Whether a pixel lies within SKYLINE_PX of a true pixel of the given kind.
         let near = |i: usize, sky: bool| {
@@ -611,13 +639,20 @@ impl MissCause {
 pub const NEAR_SURFACE_M: f64 = 40.0;
 
 /// Markdown of the planner's view.
-pub fn planner_markdown(planner: &BTreeMap<(String, String), PlannerView>) -> String {
-    let mut s = String::from(
-        "\n**Planner's view** (nearest obstacle in the 2 m corridor, metric scale, against the \
+pub fn planner_markdown(
+    planner: &BTreeMap<(String, String), PlannerView>,
+    corridor: &Corridor,
+) -> String {
+    let mut s = format!(
+        "\n**Planner's view** (nearest obstacle in the {} m corridor, from {} m above the road and \
+         of at least {} px, metric scale, against the \
          same on the true depth at the target time; sky: true +inf pixels published nearer \
          than 80 m, of them within 2 px of a true surface, and surfaces nearer than 80 m published \
          as +inf, of them nearer than 40 m and within 2 px of true sky; misses: the forecast's obstacle > 15 % nearer / farther than the true one, \
          and what the true depth has where the forecast puts a too-near obstacle)\n\n| horizon | method | forecasts | within 15 % | phantoms (< half) | sky as surface | of it at the skyline | surface as sky | of it < 40 m | of it at the skyline | nearer / farther | nearer from sky / road / obstacle / beside |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        corridor.width_m,
+        corridor.min_height_m,
+        corridor.min_pixels,
     );
     for ((k, method), p) in planner {
         s += &format!(
@@ -723,6 +758,8 @@ pub struct EvalOptions<'a> {
     pub sky_thresholds: &'a [SkyThreshold],
     /// Write PNG strips (frame t | ground truth t+k | forecast | Copy-Last | error) here.
     pub viz: Option<&'a Path>,
+    /// The planner's view's corridor (the same for forecasts and the truth).
+    pub corridor: Corridor,
 }
 
 /// Evaluates `forecasters` (and the baselines) on a split of `data`.
@@ -738,6 +775,7 @@ pub fn evaluate(
         camera_height,
         sky_thresholds,
         viz,
+        corridor,
     } = *opts;
     let (_ovs, mut oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
     // Learned-pose models give depth up to scale: their metric rows use the camera height.
@@ -833,7 +871,7 @@ pub fn evaluate(
                     planner
                         .entry(("k0".into(), "oracle".into()))
                         .or_default()
-                        .add(gt, &metric, seq.source_size, intr);
+                        .add_in(&corridor, gt, &metric, seq.source_size, intr);
                     breakdown
                         .entry(("k0".into(), "oracle".into()))
                         .or_default()
@@ -945,7 +983,7 @@ pub fn evaluate(
                             planner
                                 .entry((hk.clone(), method.clone()))
                                 .or_default()
-                                .add(gt, &metric, seq.source_size, intr);
+                                .add_in(&corridor, gt, &metric, seq.source_size, intr);
                             if method == "defnet" || method == "copy_last" {
                                 breakdown
                                     .entry((hk.clone(), method.clone()))
@@ -983,6 +1021,7 @@ pub fn evaluate(
         images,
         breakdown,
         sky_thresholds,
+        corridor,
     })
 }
 
@@ -1244,6 +1283,42 @@ mod tests {
         assert_eq!((p.surface_pixels, p.surface_as_sky), (6, 2));
         assert_eq!(p.surface_as_sky_at_skyline, 1);
         assert_eq!(p.surface_as_sky_near, 2);
+    }
+
+    #[test]
+    fn a_higher_kerb_takes_road_published_too_near_for_road() {
+        // A flat road 1.65 m below the camera and a wall 12 m ahead in the centre columns.
+        let (w, h) = (64usize, 32usize);
+        let intr = [32.0, 32.0, 31.5, 15.5];
+        let mut gt = vec![f32::INFINITY; w * h];
+        for v in 16..h {
+            for u in 0..w {
+                gt[v * w + u] = (32.0 * 1.65 / (v as f64 - 15.5)) as f32;
+            }
+        }
+        for v in 0..h {
+            for u in 28..36 {
+                gt[v * w + u] = gt[v * w + u].min(12.0);
+            }
+        }
+        // Road 4.0-4.2 m ahead (rows 28-29) published at 3 m: 0.38-0.48 m above the ground.
+        let mut pred = gt.clone();
+        for v in 28..30 {
+            for u in 30..32 {
+                pred[v * w + u] = 3.0;
+            }
+        }
+        let size = (w as u32, h as u32);
+        let mut kerb_03 = PlannerView::default();
+        kerb_03.add(&gt, &pred, size, intr);
+        assert_eq!((kerb_03.within_15, kerb_03.phantoms), (0, 1));
+        let c = Corridor {
+            min_height_m: 0.5,
+            ..Corridor::default()
+        };
+        let mut kerb_05 = PlannerView::default();
+        kerb_05.add_in(&c, &gt, &pred, size, intr);
+        assert_eq!((kerb_05.within_15, kerb_05.phantoms), (1, 0));
     }
 
     #[test]
