@@ -1285,9 +1285,9 @@ mod tests {
         assert_eq!(p.surface_as_sky_near, 2);
     }
 
-    #[test]
-    fn a_higher_kerb_takes_road_published_too_near_for_road() {
-        // A flat road 1.65 m below the camera and a wall 12 m ahead in the centre columns.
+    /// 64 x 32 px (size, intrinsics, true depth): a flat road 1.65 m below the camera, a wall
+    /// 12 m ahead in the centre columns, sky above.
+    fn road_and_wall() -> (usize, usize, [f64; 4], Vec<f32>) {
         let (w, h) = (64usize, 32usize);
         let intr = [32.0, 32.0, 31.5, 15.5];
         let mut gt = vec![f32::INFINITY; w * h];
@@ -1301,6 +1301,12 @@ mod tests {
                 gt[v * w + u] = gt[v * w + u].min(12.0);
             }
         }
+        (w, h, intr, gt)
+    }
+
+    #[test]
+    fn a_higher_kerb_takes_road_published_too_near_for_road() {
+        let (w, h, intr, gt) = road_and_wall();
         // Road 4.0-4.2 m ahead (rows 28-29) published at 3 m: 0.38-0.48 m above the ground.
         let mut pred = gt.clone();
         for v in 28..30 {
@@ -1323,20 +1329,7 @@ mod tests {
 
     #[test]
     fn planner_misses_are_traced_to_what_the_truth_has_there() {
-        // A flat road 1.65 m below the camera and a wall 12 m ahead in the centre columns.
-        let (w, h) = (64usize, 32usize);
-        let intr = [32.0, 32.0, 31.5, 15.5];
-        let mut gt = vec![f32::INFINITY; w * h];
-        for v in 16..h {
-            for u in 0..w {
-                gt[v * w + u] = (32.0 * 1.65 / (v as f64 - 15.5)) as f32;
-            }
-        }
-        for v in 0..h {
-            for u in 28..36 {
-                gt[v * w + u] = gt[v * w + u].min(12.0);
-            }
-        }
+        let (w, h, intr, gt) = road_and_wall();
         let mut p = PlannerView::default();
         p.add(&gt, &gt, (w as u32, h as u32), intr);
         assert_eq!((p.within_15, p.nearer, p.farther), (1, 0, 0));
