@@ -333,3 +333,17 @@ fn weights_show_and_set_sky_threshold() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("[NAME=]LOGIT"));
 }
+
+#[test]
+fn eval_refuses_a_corridor_that_makes_no_sense() {
+    // A kerb above the corridor's 2.5 m ceiling: every point would be road or overhead.
+    let out = defnet()
+        .args(["eval", "--data"])
+        .arg(common::repo().join("bags/sample"))
+        .args(["--min-obstacle-height", "3"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("heights ordered"), "{err}");
+}

@@ -53,6 +53,23 @@ pub struct Corridor {
     pub min_pixels: usize,
 }
 
+impl Corridor {
+    /// An error unless every size is finite and >= 0, the heights are ordered and the
+    /// range is > 0.
+    pub fn check(&self) -> Result<(), PlanningError> {
+        let c = self;
+        let sizes = [c.width_m, c.camera_height_m, c.min_height_m, c.max_height_m];
+        if sizes.iter().all(|v| v.is_finite() && *v >= 0.0)
+            && c.min_height_m <= c.max_height_m
+            && c.max_range_m > 0.0
+        {
+            Ok(())
+        } else {
+            Err(PlanningError::Corridor(*c))
+        }
+    }
+}
+
 impl Default for Corridor {
     fn default() -> Self {
         Corridor {
@@ -126,13 +143,7 @@ impl<'a> DepthView<'a> {
     /// Every pixel inside `corridor`: (row-major index, depth in metres).
     pub fn corridor_points(&self, corridor: &Corridor) -> Result<Vec<(usize, f64)>, PlanningError> {
         let c = corridor;
-        let sizes = [c.width_m, c.camera_height_m, c.min_height_m, c.max_height_m];
-        if !(sizes.iter().all(|v| v.is_finite() && *v >= 0.0)
-            && c.min_height_m <= c.max_height_m
-            && c.max_range_m > 0.0)
-        {
-            return Err(PlanningError::Corridor(*c));
-        }
+        c.check()?;
         Ok(self
             .depth
             .iter()

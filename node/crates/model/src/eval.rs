@@ -777,6 +777,7 @@ pub fn evaluate(
         viz,
         corridor,
     } = *opts;
+    corridor.check()?;
     let (_ovs, mut oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
     // Learned-pose models give depth up to scale: their metric rows use the camera height.
     let learned = load_checkpoint(oracle_path)?.options.pose_source == PoseSource::Learned;
