@@ -18,10 +18,10 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use common::Args;
 use defnet_model::data::Sequence;
-use defnet_model::eval::PlannerView;
+use defnet_model::eval::{source_intrinsics, PlannerView};
 use defnet_msgs::planning::{Corridor, DepthView};
 use tch::{Kind, Tensor};
 
@@ -84,10 +84,9 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Intrinsics `[fx, fy, cx, cy]` of a drive.
+/// Intrinsics `[fx, fy, cx, cy]` of a drive at its ground truth's size.
 fn intrinsics(seq: &Sequence) -> Result<[f64; 4]> {
-    let k = Vec::<f64>::try_from(seq.k.to_kind(Kind::Double).flatten(0, -1))?;
-    Ok([k[0], k[4], k[2], k[5]])
+    source_intrinsics(seq).with_context(|| format!("{}: no 3 x 3 camera matrix", seq.name))
 }
 
 /// The planner's view in corridor `c` of the true depth times noise of `sigma` smoothed over

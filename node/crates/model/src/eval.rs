@@ -160,8 +160,9 @@ pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
     Vec::<f32>::try_from(&d).unwrap_or_default()
 }
 
-/// Intrinsics (fx, fy, cx, cy) of `seq` at the ground truth's size.
-fn source_intrinsics(seq: &Sequence) -> Option<[f64; 4]> {
+/// Intrinsics (fx, fy, cx, cy) of `seq` at the ground truth's size; `None` when its
+/// camera matrix is not 3 x 3.
+pub fn source_intrinsics(seq: &Sequence) -> Option<[f64; 4]> {
     let k = Vec::<f32>::try_from(&seq.k.contiguous().view([-1])).ok()?;
     if k.len() != 9 {
         return None;
@@ -521,19 +522,13 @@ impl PlannerView {
     /// Compares one forecast `pred` with the true depth `gt` (both at `size`, intrinsics
     /// `intr` of that size, metres) in the default corridor.
     pub fn add(&mut self, gt: &[f32], pred: &[f32], size: (u32, u32), intr: [f64; 4]) {
-        self.add_in(
-            &defnet_msgs::planning::Corridor::default(),
-            gt,
-            pred,
-            size,
-            intr,
-        );
+        self.add_in(&Corridor::default(), gt, pred, size, intr);
     }
 
     /// [`Self::add`] in corridor `c` (the same for the forecast and the truth).
     pub fn add_in(
         &mut self,
-        c: &defnet_msgs::planning::Corridor,
+        c: &Corridor,
         gt: &[f32],
         pred: &[f32],
         size: (u32, u32),
