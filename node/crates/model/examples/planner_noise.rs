@@ -1,5 +1,5 @@
-//! How much per-pixel depth error the planner's view tolerates (README: "The planner's
-//! view and the sky"): the true depth of each frame, multiplied by log-normal noise, against
+//! How much per-pixel depth error the planner's view tolerates (README: "How much error the
+//! planner's view tolerates"): the true depth of each frame, multiplied by log-normal noise, against
 //! the same true depth, scored as `defnet eval` scores a forecast (`PlannerView`: the nearest
 //! obstacle in the default corridor within 15 %, and phantoms nearer than half).
 //!
