@@ -95,7 +95,8 @@ fn forecaster_starts_exactly_as_copy_last() {
 }
 
 #[test]
-fn an_oracle_grown_an_image_skip_or_a_motion_hint_starts_as_the_oracle_it_came_from() {
+fn an_oracle_grown_an_image_skip_a_motion_hint_or_decoder_blocks_starts_as_the_oracle_it_came_from()
+{
     tch::manual_seed(5);
     let cfg = ModelConfig::tiny(0);
     let old_vs = nn::VarStore::new(tch::Device::Cpu);
@@ -110,6 +111,10 @@ fn an_oracle_grown_an_image_skip_or_a_motion_hint_starts_as_the_oracle_it_came_f
         },
         ModelConfig {
             motion_hint: true,
+            ..cfg.clone()
+        },
+        ModelConfig {
+            decoder_blocks: 2,
             ..cfg.clone()
         },
     ] {
@@ -140,6 +145,21 @@ fn an_oracle_grown_an_image_skip_or_a_motion_hint_starts_as_the_oracle_it_came_f
             let a = grown.forward_parts(&image, Some(&hint)).0;
             let b = grown.forward_parts(&image, None).0;
             assert!((a - b).abs().max().double_value(&[]) > 1e-3);
+        }
+        // The blocks are there: once their second convs move, the depth does too.
+        if grown_cfg.decoder_blocks > 0 {
+            let mut moved = 0;
+            tch::no_grad(|| {
+                for (name, mut v) in grown_vs.variables() {
+                    if name.contains("fuse") && name.ends_with("r1b.weight") {
+                        let _ = v.fill_(0.01);
+                        moved += 1;
+                    }
+                }
+            });
+            assert_eq!(moved, cfg.decoder_channels.len());
+            let diff = (logit(&grown) - logit(&old)).abs().max().double_value(&[]);
+            assert!(diff > 1e-3, "the blocks change nothing: {diff}");
         }
     }
 }

@@ -664,6 +664,14 @@ struct TrainArgs {
     /// (instead of scoring them against the border-padded edge).
     #[arg(long)]
     mask_out_of_view: bool,
+    /// Also train on every drive's mirror image (left and right swapped, poses and
+    /// intrinsics reflected to match): flip augmentation.
+    #[arg(long)]
+    mirror: bool,
+    /// Oracle stage: residual blocks after each depth-decoder stage, each starting as the
+    /// identity (so `--init` from an Oracle without them starts as that Oracle).
+    #[arg(long, default_value_t = 0)]
+    decoder_blocks: usize,
     /// Odometry poses: weight of the prior that pushes beyond `far_depth` the pixels above
     /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
@@ -732,6 +740,8 @@ fn train(args: TrainArgs) -> Result<()> {
         o.motion_hint = args.motion_hint;
         o.wide_baseline = args.wide_baseline;
         o.mask_out_of_view = args.mask_out_of_view;
+        o.mirror = args.mirror;
+        o.decoder_blocks = args.decoder_blocks;
         o.sky_prior = args.sky_prior;
         o.road_bound = args.road_bound;
         o.camera_height_m = args.camera_height;

@@ -58,6 +58,11 @@ pub struct ModelConfig {
     /// finest level is at half resolution. Files from before it existed had none.
     #[serde(default)]
     pub decoder_image_skip: bool,
+    /// Residual blocks after each depth-decoder stage (more depth for the decoder, whose
+    /// widths are the tiny preset's narrowest). Each starts as the identity, so an Oracle
+    /// grown them by `init` starts as the one it came from. Files from before it: none.
+    #[serde(default)]
+    pub decoder_blocks: usize,
     /// A sky head beside the depth decoder: a per-pixel logit that the pixel has no surface
     /// within range (sky), read from the decoder's last features (detached: depth training
     /// never sees it) and the image. Where it is positive the published depth is +inf.
@@ -113,6 +118,7 @@ impl ModelConfig {
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
             decoder_image_skip: false,
+            decoder_blocks: 0,
             sky_head: false,
             sky_threshold: 0.0,
             sky_residual: false,
@@ -142,6 +148,7 @@ impl ModelConfig {
             warp_refine: true,
             far_depth: DEFAULT_FAR_DEPTH,
             decoder_image_skip: false,
+            decoder_blocks: 0,
             sky_head: false,
             sky_threshold: 0.0,
             sky_residual: false,

@@ -181,6 +181,65 @@ impl Sequence {
     pub fn has_poses(&self) -> bool {
         self.frames.iter().all(|f| f.pose.is_some())
     }
+
+    /// The same drive seen in a mirror (left and right swapped), for training augmentation:
+    /// images and flow flipped left to right (the flow's x negated), the principal point
+    /// mirrored (`cx -> W - 1 - cx`, pixel centres) and each pose reflected in the camera's
+    /// y-z plane ([`mirror_pose`]), so every relative pose, and with it the view synthesis,
+    /// stays consistent with the flipped images.
+    pub fn mirrored(&self) -> Sequence {
+        let frames = self
+            .frames
+            .iter()
+            .map(|f| Frame {
+                stamp_ns: f.stamp_ns,
+                image: f.image.flip([2]),
+                flow: mirror_flow(&f.flow),
+                pose: f.pose.map(|p| mirror_pose(&p)),
+                depth_gt: f.depth_gt.as_ref().map(|d| {
+                    let w = self.source_size.0 as usize;
+                    d.chunks(w.max(1))
+                        .flat_map(|row| row.iter().rev().copied())
+                        .collect()
+                }),
+            })
+            .collect();
+        Sequence {
+            name: format!("{}~mirrored", self.name),
+            frames,
+            k: mirror_intrinsics(&self.k, self.frames[0].image.size()[2]),
+            source_size: self.source_size,
+        }
+    }
+}
+
+/// A flow field (2 x H x W, pixels) in a mirror: flipped left to right, x negated.
+pub fn mirror_flow(flow: &Tensor) -> Tensor {
+    flow.flip([2]) * Tensor::from_slice(&[-1f32, 1.0]).view([2, 1, 1])
+}
+
+/// Intrinsics (3 x 3) of the mirrored image `width` pixels wide: `cx -> width - 1 - cx` in the
+/// pixel-centre convention, and the skew negated.
+pub fn mirror_intrinsics(k: &Tensor, width: i64) -> Tensor {
+    let m = k.copy();
+    let cx = m.double_value(&[0, 2]);
+    let skew = m.double_value(&[0, 1]);
+    let _ = m.get(0).get(2).fill_((width - 1) as f64 - cx);
+    let _ = m.get(0).get(1).fill_(-skew);
+    m
+}
+
+/// `S T S` with `S = diag(-1, 1, 1)`: the pose of the mirrored camera in the mirrored world.
+/// A proper rigid motion again (the two reflections cancel), and the relative pose of two
+/// mirrored poses is the mirrored relative pose.
+pub fn mirror_pose(p: &Isometry3<f64>) -> Isometry3<f64> {
+    let t = p.translation.vector;
+    let q = p.rotation.quaternion();
+    // S R S keeps the rotation angle and maps the axis (x, y, z) to (x, -y, -z).
+    Isometry3::from_parts(
+        Translation3::new(-t.x, t.y, t.z),
+        UnitQuaternion::new_unchecked(Quaternion::new(q.w, q.i, -q.j, -q.k)),
+    )
 }
 
 /// Whether `bag` records camera poses on /tf (reads that topic only, up to the first).
@@ -235,4 +294,101 @@ pub fn window(cfg: &ModelConfig, t: usize) -> Vec<usize> {
     (0..cfg.window)
         .map(|i| t - (cfg.window - 1 - i) * cfg.stride)
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::rigid_flow;
+    use nalgebra::{Matrix4, Vector3};
+
+    fn pose() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.4, -0.1, 1.3),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.02, -0.05, 0.01)),
+        )
+    }
+
+    fn to_tensor(p: &Isometry3<f64>) -> Tensor {
+        let m = p.to_homogeneous();
+        let v: Vec<f32> = (0..16).map(|i| m[(i / 4, i % 4)] as f32).collect();
+        Tensor::from_slice(&v).view([1, 4, 4])
+    }
+
+    #[test]
+    fn a_mirrored_pose_is_the_reflection_conjugate() {
+        let s = Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, 1.0, 1.0, 1.0));
+        let p = pose();
+        let want = s * p.to_homogeneous() * s;
+        let got = mirror_pose(&p).to_homogeneous();
+        assert!((got - want).abs().max() < 1e-12, "{got} vs {want}");
+        let q = Isometry3::from_parts(
+            Translation3::new(-2.0, 0.3, 7.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(-0.1, 0.3, 0.2)),
+        );
+        let rel = mirror_pose(&(q.inverse() * p)).to_homogeneous();
+        let of_mirrored = (mirror_pose(&q).inverse() * mirror_pose(&p)).to_homogeneous();
+        assert!((rel - of_mirrored).abs().max() < 1e-12);
+    }
+
+    /// The view synthesis' geometry of a mirrored scene is the mirror of the scene's: the
+    /// rigid flow of the flipped depth under the mirrored pose and intrinsics is the
+    /// mirrored rigid flow.
+    #[test]
+    fn the_mirrored_scene_moves_as_the_mirror_of_the_scene() {
+        tch::manual_seed(3);
+        let (h, w) = (16i64, 24i64);
+        let depth = Tensor::rand([1, 1, h, w], (tch::Kind::Float, tch::Device::Cpu)) * 20.0 + 2.0;
+        let k = Tensor::from_slice(&[20f32, 0.0, 9.3, 0.0, 21.0, 7.6, 0.0, 0.0, 1.0]).view([3, 3]);
+        let flow = rigid_flow(&depth, &to_tensor(&pose()), &k.unsqueeze(0));
+        let mirrored = rigid_flow(
+            &depth.flip([3]),
+            &to_tensor(&mirror_pose(&pose())),
+            &mirror_intrinsics(&k, w).unsqueeze(0),
+        );
+        let want = mirror_flow(&flow.squeeze_dim(0));
+        let err = (mirrored.squeeze_dim(0) - &want)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(err < 1e-3, "max difference {err} px");
+        // And it is not the unmirrored flow (the scene is not symmetric).
+        let diff = (&want - flow.squeeze_dim(0)).abs().max().double_value(&[]);
+        assert!(diff > 0.1, "{diff}");
+        assert!((mirror_intrinsics(&k, w).double_value(&[0, 2]) - (23.0 - 9.3)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_mirrored_sequence_flips_every_frame_and_mirrors_twice_to_itself() {
+        tch::manual_seed(4);
+        let frame = |i: i64| Frame {
+            stamp_ns: i,
+            image: Tensor::rand([3, 4, 6], (tch::Kind::Float, tch::Device::Cpu)),
+            flow: Tensor::randn([2, 4, 6], (tch::Kind::Float, tch::Device::Cpu)),
+            pose: Some(pose()),
+            depth_gt: Some((0..6).map(|v| v as f32).collect()),
+        };
+        let seq = Sequence {
+            name: "a".into(),
+            frames: vec![frame(0), frame(1)],
+            k: Tensor::from_slice(&[5f32, 0.0, 2.0, 0.0, 5.0, 1.5, 0.0, 0.0, 1.0]).view([3, 3]),
+            source_size: (3, 2),
+        };
+        let m = seq.mirrored();
+        assert_eq!(
+            m.frames[0].depth_gt.as_deref(),
+            Some(&[2f32, 1.0, 0.0, 5.0, 4.0, 3.0][..])
+        );
+        let img = &seq.frames[1].image;
+        assert!(m.frames[1].image.double_value(&[0, 2, 5]) == img.double_value(&[0, 2, 0]));
+        let back = m.mirrored();
+        for (a, b) in seq.frames.iter().zip(&back.frames) {
+            assert!(a.image.equal(&b.image));
+            assert!(a.flow.allclose(&b.flow, 0.0, 0.0, false));
+            let (pa, pb) = (a.pose.unwrap(), b.pose.unwrap());
+            assert!((pa.to_homogeneous() - pb.to_homogeneous()).abs().max() < 1e-12);
+        }
+        assert!(seq.k.allclose(&back.k, 0.0, 1e-6, false));
+        assert!(!seq.k.allclose(&m.k, 0.0, 1e-6, false));
+    }
 }

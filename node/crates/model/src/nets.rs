@@ -110,6 +110,9 @@ impl PyramidEncoder {
 pub struct DepthDecoder {
     up: Vec<nn::Conv2D>,
     fuse: Vec<nn::Conv2D>,
+    /// Per stage (coarse to fine, as `fuse`): residual blocks after the fuse conv
+    /// ([`ModelConfig::decoder_blocks`]).
+    blocks: Vec<Vec<(nn::Conv2D, nn::Conv2D)>>,
     out: nn::Conv2D,
     image_skip: bool,
     motion_hint: bool,
@@ -252,6 +255,7 @@ impl DepthDecoder {
             ));
         }
         DepthDecoder {
+            blocks: up.iter().map(|_| Vec::new()).collect(),
             up,
             fuse,
             out: conv(&p / "disp", dec[0], 1, 3, 1),
@@ -260,6 +264,30 @@ impl DepthDecoder {
             sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0], sky_residual)),
             sky_threshold: sky.unwrap_or(0.0),
         }
+    }
+
+    /// The same decoder with `blocks` residual blocks after each stage's fuse conv
+    /// ([`ModelConfig::decoder_blocks`]), under the same path `p` as [`DepthDecoder::with_sky`]
+    /// and the same `dec` widths. Each block adds `conv(elu(conv(x)))` to `x`, its second
+    /// conv initialised to zero: it starts as the identity, so a decoder grown blocks by
+    /// `init` from one without them starts as that decoder exactly.
+    pub fn with_residual_blocks(mut self, p: nn::Path, dec: &[i64], blocks: usize) -> Self {
+        let n = dec.len();
+        self.blocks = (0..n)
+            .rev()
+            .map(|l| {
+                let c = dec[l];
+                (0..blocks)
+                    .map(|j| {
+                        (
+                            conv(&p / format!("fuse{l}r{j}a"), c, c, 3, 1),
+                            zero_conv(&p / format!("fuse{l}r{j}b"), c, c, 3),
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        self
     }
 
     /// The sky logit above which the published depth is +inf.
@@ -325,6 +353,9 @@ impl DepthDecoder {
                 x = Tensor::cat(&[&x, &h.to_kind(x.kind())], 1);
             }
             x = self.fuse[i].forward(&x).elu();
+            for (a, b) in &self.blocks[i] {
+                x = &x + b.forward(&a.forward(&x).elu());
+            }
         }
         let sky = self
             .sky
@@ -416,6 +447,11 @@ impl Oracle {
                 cfg.sky_head.then_some(cfg.sky_threshold),
                 false,
                 cfg.motion_hint,
+            )
+            .with_residual_blocks(
+                p / "depth_decoder",
+                &cfg.decoder_channels,
+                cfg.decoder_blocks,
             ),
         }
     }
@@ -801,6 +837,11 @@ impl DeFNet {
                 cfg.sky_head.then_some(cfg.sky_threshold),
                 cfg.sky_residual,
                 cfg.motion_hint,
+            )
+            .with_residual_blocks(
+                p / "depth_decoder",
+                &cfg.decoder_channels,
+                cfg.decoder_blocks,
             ),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",

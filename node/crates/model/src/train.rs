@@ -127,6 +127,10 @@ pub struct TrainOptions {
     /// start is that Oracle exactly.
     #[serde(default)]
     pub decoder_image_skip: bool,
+    /// Oracle stage: residual blocks after each depth-decoder stage
+    /// ([`ModelConfig::decoder_blocks`]); the forecasters inherit them from their Oracle.
+    #[serde(default)]
+    pub decoder_blocks: usize,
     /// Oracle stage: the depth decoder also reads the motion hint, what the previous frame's
     /// flow (with `flow_noise`) and the odometry triangulate ([`ModelConfig::motion_hint`]).
     /// With `init` from an Oracle without it, the new input channels start at zero.
@@ -192,6 +196,11 @@ pub struct TrainOptions {
     /// border-padded edge. Off: files from before it.
     #[serde(default)]
     pub mask_out_of_view: bool,
+    /// Train on every drive and on its mirror image ([`Sequence::mirrored`]: left and right
+    /// swapped, poses and intrinsics reflected to match), so each sample is mirrored with
+    /// probability one half, as monodepth2's flip augmentation. Off: files from before it.
+    #[serde(default)]
+    pub mirror: bool,
     /// Odometry poses: weight of a prior that pushes to the far end (beyond `far_depth`) the
     /// pixels that look like sky to the view synthesis: above the horizon of a level camera
     /// (by [`SKY_MARGIN_PX`]), in a sample whose camera moved at least [`SKY_MIN_TRAVEL_M`]
@@ -356,6 +365,8 @@ impl TrainOptions {
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
+            mirror: false,
+            decoder_blocks: 0,
             sky_prior: 0.0,
             sky_max_parallax_px: DEFAULT_SKY_MAX_PARALLAX_PX,
             sky_head: 0.0,
@@ -948,6 +959,7 @@ pub fn train(
             let vs = nn::VarStore::new(device);
             let mut cfg = ModelConfig::of(opt.preset, 0);
             cfg.decoder_image_skip |= opt.decoder_image_skip;
+            cfg.decoder_blocks = opt.decoder_blocks;
             cfg.motion_hint |= opt.motion_hint;
             cfg.sky_head |= opt.sky_head > 0.0;
             let o = Oracle::new(&vs.root(), &cfg);
@@ -966,6 +978,7 @@ pub fn train(
     let mut opt = opt.clone();
     // The config holds it (the Oracle's, for a forecaster): the saved options then agree.
     opt.decoder_image_skip = cfg.decoder_image_skip;
+    opt.decoder_blocks = cfg.decoder_blocks;
     opt.motion_hint = cfg.motion_hint;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
@@ -1044,7 +1057,7 @@ pub fn train(
     );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
-    let seqs: Vec<Sequence> = bags
+    let mut seqs: Vec<Sequence> = bags
         .iter()
         .map(|b| load_sequence_with(b, &cfg, DepthLabels::Never, dis_of(opt.flow_source)))
         .collect::<Result<_>>()?;
@@ -1056,6 +1069,11 @@ pub fn train(
                 bag.display()
             );
         }
+    }
+
+    if opt.mirror {
+        let mirrored: Vec<Sequence> = seqs.iter().map(Sequence::mirrored).collect();
+        seqs.extend(mirrored);
     }
 
     // (sequence, target, [source, source]) candidates.
@@ -1534,6 +1552,70 @@ mod tests {
         assert_eq!(chain_steps(4, 4), Vec::<(usize, usize)>::new());
         assert_eq!(chain_steps(2, 4), vec![(2, 3), (3, 4)]);
         assert_eq!(chain_steps(6, 4), vec![(6, 5), (5, 4)]);
+    }
+
+    /// The view synthesis is blind to a mirror: a sample of the mirrored drive, scored with
+    /// the mirrored depth, has the loss of the sample itself, every term included (the wide
+    /// baseline, the road bound, the flow consistency). So `mirror` adds samples of the same
+    /// objective, not a different one.
+    #[test]
+    fn a_mirrored_sample_has_the_loss_of_the_sample() {
+        tch::manual_seed(11);
+        let (h, w) = (16, 24);
+        let mut seq = drive(12);
+        for f in &mut seq.frames {
+            f.image = Tensor::rand([3, h, w], (Kind::Float, tch::Device::Cpu));
+            f.flow = Tensor::randn([2, h, w], (Kind::Float, tch::Device::Cpu));
+        }
+        seq.k = Tensor::from_slice(&[20f32, 0.0, 9.4, 0.0, 20.0, 7.3, 0.0, 0.0, 1.0]).view([3, 3]);
+        let mirrored = [seq.mirrored()];
+        let seqs = [seq];
+        let mut opt = TrainOptions::new(Stage::Oracle);
+        opt.wide_baseline = 3;
+        opt.road_bound = 1.0;
+        // The flow terms' input noise is drawn afresh on each call.
+        opt.flow_noise = 0.0;
+        let mut cfg = ModelConfig::tiny(0);
+        (cfg.height, cfg.width) = (h, w);
+        let batch = [(0, 5, [4, 6]), (0, 8, [7, 9])];
+        // Depths of about 6 m on the left to 45 m on the right: everything stays in front of
+        // every source camera (a point behind one projects through a clamped depth, which no
+        // mirror undoes), and the unmirrored depth is wrong for the mirrored drive.
+        let across = Tensor::linspace(-4.0, -6.5, w, (Kind::Float, tch::Device::Cpu));
+        let logit = Tensor::rand([2, 1, h, w], (Kind::Float, tch::Device::Cpu)) * 0.3 + across;
+        let score = |seqs: &[Sequence], logit: &Tensor| {
+            let (loss, terms) = view_synthesis_loss(
+                seqs,
+                &batch,
+                (logit, None),
+                &opt,
+                &cfg,
+                tch::Device::Cpu,
+                None,
+            );
+            (loss.double_value(&[]), terms)
+        };
+        let (loss, terms) = score(&seqs, &logit);
+        let (m_loss, m_terms) = score(&mirrored, &logit.flip([3]));
+        assert!(
+            (loss - m_loss).abs() < 1e-4 * loss,
+            "loss {loss}, mirrored {m_loss}; terms {terms:?}, mirrored {m_terms:?}"
+        );
+        for (i, (a, b)) in terms.iter().zip(&m_terms).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs().max(1e-6),
+                "term {i}: {a} against {b}"
+            );
+        }
+        assert!(terms[3] > 0.0, "the flow term took part");
+        // The unmirrored depth on the mirrored drive is another sample.
+        let (_, other) = score(&mirrored, &logit);
+        assert!(
+            (other[3] - terms[3]).abs() > 1e-2 * terms[3],
+            "flow term {} against {}",
+            other[3],
+            terms[3]
+        );
     }
 
     #[test]
