@@ -61,7 +61,9 @@ pub struct ModelConfig {
     /// Residual blocks after each depth-decoder stage (more depth for the decoder, whose
     /// widths are the tiny preset's narrowest). Each starts as the identity, so an Oracle
     /// grown them by `init` starts as the one it came from. Files from before it: none.
-    #[serde(default)]
+    /// Left out of the JSON when 0, so a config without blocks reads and writes as before
+    /// (the node's model id hashes the config).
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub decoder_blocks: usize,
     /// A sky head beside the depth decoder: a per-pixel logit that the pixel has no surface
     /// within range (sky), read from the decoder's last features (detached: depth training
@@ -96,6 +98,10 @@ pub const DEFAULT_FAR_DEPTH: f64 = 80.0;
 
 fn default_far_depth() -> f64 {
     DEFAULT_FAR_DEPTH
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl ModelConfig {
