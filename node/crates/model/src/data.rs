@@ -182,6 +182,11 @@ impl Sequence {
         self.frames.iter().all(|f| f.pose.is_some())
     }
 
+    /// Width of the images at model resolution, pixels (0 for a drive without frames).
+    fn model_width(&self) -> i64 {
+        self.frames.first().map_or(0, |f| f.image.size()[2])
+    }
+
     /// The same drive seen in a mirror (left and right swapped), for training augmentation:
     /// images and flow flipped left to right (the flow's x negated), the principal point
     /// mirrored (`cx -> W - 1 - cx`, pixel centres) and each pose reflected in the camera's
@@ -207,7 +212,7 @@ impl Sequence {
         Sequence {
             name: format!("{}~mirrored", self.name),
             frames,
-            k: mirror_intrinsics(&self.k, self.frames[0].image.size()[2]),
+            k: mirror_intrinsics(&self.k, self.model_width()),
             source_size: self.source_size,
         }
     }
@@ -282,11 +287,16 @@ pub fn dataset_bags(path: &Path, split: &str) -> Result<Vec<PathBuf>> {
 /// `source`; `None` when either frame has no pose.
 pub fn relative_pose(seq: &Sequence, source: usize, target: usize) -> Option<Tensor> {
     let (s, t) = (seq.frames[source].pose?, seq.frames[target].pose?);
-    let m = (s.inverse() * t).to_homogeneous();
+    Some(pose_tensor(&(s.inverse() * t)))
+}
+
+/// A rigid motion as a 4 x 4 homogeneous matrix (f32).
+pub fn pose_tensor(p: &Isometry3<f64>) -> Tensor {
+    let m = p.to_homogeneous();
     let v: Vec<f32> = (0..4)
         .flat_map(|r| (0..4).map(move |c| m[(r, c)] as f32))
         .collect();
-    Some(Tensor::from_slice(&v).view([4, 4]))
+    Tensor::from_slice(&v).view([4, 4])
 }
 
 /// Window frame indices (oldest first) ending at `t`.
@@ -310,9 +320,7 @@ mod tests {
     }
 
     fn to_tensor(p: &Isometry3<f64>) -> Tensor {
-        let m = p.to_homogeneous();
-        let v: Vec<f32> = (0..16).map(|i| m[(i / 4, i % 4)] as f32).collect();
-        Tensor::from_slice(&v).view([1, 4, 4])
+        pose_tensor(p).unsqueeze(0)
     }
 
     #[test]
