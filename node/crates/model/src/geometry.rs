@@ -206,6 +206,11 @@ pub fn parallax(flow: &Tensor, t_other_target: &Tensor, k: &Tensor) -> Tensor {
 /// Bilinear backward warp of features by a flow field (pixels of that level): output pixel
 /// p takes `x` at p + flow(p), border-padded.
 pub fn warp_features(x: &Tensor, flow: &Tensor) -> Tensor {
+    sample_at(x, flow, 0)
+}
+
+/// `x` sampled at p + flow(p): grid_sampler's `mode` (0 bilinear, 1 nearest), border padding.
+fn sample_at(x: &Tensor, flow: &Tensor, mode: i64) -> Tensor {
     let s = x.size();
     let (h, w) = (s[2], s[3]);
     let opts = (x.kind(), x.device());
@@ -217,7 +222,7 @@ pub fn warp_features(x: &Tensor, flow: &Tensor) -> Tensor {
         .expand([s[0], h, w], true);
     let gu = ((u + flow.select(1, 0)) * 2.0 + 1.0) / w as f64 - 1.0;
     let gv = ((v + flow.select(1, 1)) * 2.0 + 1.0) / h as f64 - 1.0;
-    x.grid_sampler(&Tensor::stack(&[gu, gv], 3), 0, 1, false)
+    x.grid_sampler(&Tensor::stack(&[gu, gv], 3), mode, 1, false)
 }
 
 /// The backward flow of a forward one: `flow` (B x 2 x H x W, pixels) on frame a's grid
@@ -230,6 +235,24 @@ pub fn invert_flow(flow: &Tensor, iterations: usize) -> Tensor {
         g = -warp_features(flow, &g);
     }
     g
+}
+
+/// Rounds of [`invert_flow`] in [`extrapolated_displacement`].
+pub const EXTRAPOLATION_ITERATIONS: usize = 5;
+
+/// Where each pixel of frame t+k comes from in frame t, if every pixel keeps the image
+/// velocity it had from t-1 to t: `flow` (B x 2 x H x W, pixels) is that flow on t-1's grid;
+/// inverted it moves t's pixels back into t-1, so t's pixels land at q - k g(q) in t+k, and
+/// that forward field inverted once more is the backward displacement on t+k's grid into t
+/// (pixels; [`warp_features`] of frame t's features by it is the extrapolation).
+pub fn extrapolated_displacement(flow: &Tensor, k: f64) -> Tensor {
+    let back = invert_flow(flow, EXTRAPOLATION_ITERATIONS);
+    invert_flow(&(back * -k), EXTRAPOLATION_ITERATIONS)
+}
+
+/// [`warp_features`] with nearest-neighbour sampling, for depth (no blend across an edge).
+pub fn sample_nearest(x: &Tensor, flow: &Tensor) -> Tensor {
+    sample_at(x, flow, 1)
 }
 
 /// Two-view triangulation of every target pixel: its correspondence in another camera is
@@ -505,6 +528,48 @@ mod tests {
                     .narrow(3, 3, w - 6)
             ) > 1e-2
         );
+    }
+
+    #[test]
+    fn the_extrapolated_displacement_carries_a_steady_motion_k_frames_on() {
+        let (h, w) = (8i64, 32i64);
+        let opts = (Kind::Float, tch::Device::Cpu);
+        // Everything moved 2 px right and 0.5 px up from t-1 to t.
+        let flow = Tensor::cat(
+            &[
+                Tensor::full([1, 1, h, w], 2.0, opts),
+                Tensor::full([1, 1, h, w], -0.5, opts),
+            ],
+            1,
+        );
+        let d = extrapolated_displacement(&flow, 3.0);
+        // A pixel of t+3 comes from 6 px left and 1.5 px down in t.
+        let want = Tensor::cat(
+            &[
+                Tensor::full([1, 1, h, w], -6.0, opts),
+                Tensor::full([1, 1, h, w], 1.5, opts),
+            ],
+            1,
+        );
+        assert!(max_abs(&(&d - &want)) < 1e-4, "{}", max_abs(&(&d - want)));
+        // A step edge moved by it stays a step: nearest sampling blends nothing.
+        let u = Tensor::arange(w, opts)
+            .view([1, 1, 1, w])
+            .expand([1, 1, h, w], true);
+        let step = u.ge(16).to_kind(Kind::Float) * 10.0 + 5.0;
+        let moved = sample_nearest(&step, &d);
+        let row = moved.get(0).get(0).get(4);
+        let values: Vec<f32> = Vec::try_from(row).expect("a row of f32");
+        assert!(values.iter().all(|v| *v == 5.0 || *v == 15.0), "{values:?}");
+        // The edge is 6 px further right, as the motion carries it.
+        assert_eq!(values[21], 5.0);
+        assert_eq!(values[22], 15.0);
+        // Bilinear sampling would blend it.
+        let blended = warp_features(&step, &(d + 0.5));
+        assert!(Vec::<f32>::try_from(blended.get(0).get(0).get(4))
+            .expect("a row of f32")
+            .iter()
+            .any(|v| *v > 5.0 && *v < 15.0));
     }
 
     #[test]
