@@ -492,6 +492,10 @@ struct EvalArgs {
     /// The planner's view's corridor (its camera height is `--camera-height`).
     #[command(flatten)]
     corridor: CorridorArgs,
+    /// Test-time mirror averaging: every network also runs on the mirrored drive and its
+    /// logits are averaged with the flipped-back result (twice the compute; not in the node).
+    #[arg(long)]
+    mirror_tta: bool,
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -508,6 +512,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             sky_thresholds: &args.sky_threshold,
             viz: args.viz.as_deref(),
             corridor: args.corridor.corridor(args.camera_height),
+            mirror_tta: args.mirror_tta,
         },
     )?;
     println!(

@@ -218,9 +218,14 @@ impl Sequence {
     }
 }
 
-/// A flow field (2 x H x W, pixels) in a mirror: flipped left to right, x negated.
+/// A flow field (2 x H x W or B x 2 x H x W, pixels) in a mirror: flipped left to right, x
+/// negated.
 pub fn mirror_flow(flow: &Tensor) -> Tensor {
-    flow.flip([2]) * Tensor::from_slice(&[-1f32, 1.0]).view([2, 1, 1])
+    flow.flip([-1])
+        * Tensor::from_slice(&[-1f32, 1.0])
+            .view([2, 1, 1])
+            .to_kind(flow.kind())
+            .to_device(flow.device())
 }
 
 /// Intrinsics (3 x 3) of the mirrored image `width` pixels wide: `cx -> width - 1 - cx` in the

@@ -6,7 +6,10 @@ use super::config::ModelConfig;
 use super::data::{
     dataset_bags, load_sequence, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
 };
-use super::nets::{far_to_infinity_slice, logit_to_depth, normalise, sky_to_far, DeFNet, Oracle};
+use super::nets::{
+    far_to_infinity_slice, logit_to_depth, mirror_average, mirror_average_sky, normalise,
+    sky_to_far, DeFNet, Oracle,
+};
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
 use super::train::{frame_motion_hint, load_checkpoint, load_oracle, PoseSource};
@@ -356,6 +359,8 @@ pub struct Evaluation {
     pub sky_thresholds: BTreeMap<String, f64>,
     /// The planner's view's corridor.
     pub corridor: Corridor,
+    /// Whether every network's output was averaged over the mirror ([`EvalOptions::mirror_tta`]).
+    pub mirror_tta: bool,
 }
 
 impl Evaluation {
@@ -388,6 +393,7 @@ impl Evaluation {
             "scenes": scenes,
             "planner": planner,
             "sky_thresholds": self.sky_thresholds,
+            "mirror_tta": self.mirror_tta,
             "corridor": {
                 "width_m": self.corridor.width_m,
                 "camera_height_m": self.corridor.camera_height_m,
@@ -755,6 +761,11 @@ pub struct EvalOptions<'a> {
     pub viz: Option<&'a Path>,
     /// The planner's view's corridor (the same for forecasts and the truth).
     pub corridor: Corridor,
+    /// Test-time mirror averaging: every network also runs on the mirrored drive (images and
+    /// flow flipped left to right, as `--mirror` trains), and its disparity and sky logits
+    /// are the mean of the two passes, flipped back. Twice the compute; Copy-Last and CV warp
+    /// copy the averaged Oracle.
+    pub mirror_tta: bool,
 }
 
 /// Evaluates `forecasters` (and the baselines) on a split of `data`.
@@ -771,6 +782,7 @@ pub fn evaluate(
         sky_thresholds,
         viz,
         corridor,
+        mirror_tta,
     } = *opts;
     corridor.check()?;
     let (_ovs, mut oracle, cfg): (nn::VarStore, Oracle, ModelConfig) = load_oracle(oracle_path)?;
@@ -782,6 +794,10 @@ pub fn evaluate(
         .collect::<Result<_>>()?;
     let sky_thresholds =
         set_sky_thresholds(&oracle_path.name, &mut oracle, &mut nets, sky_thresholds)?;
+    anyhow::ensure!(
+        !(mirror_tta && oracle.decoder.reads_motion_hint()),
+        "mirror averaging is not built for an Oracle that reads the motion hint"
+    );
     if let Some(n) = nets
         .iter()
         .find(|n| n.net.depth_decoder.sky_residual() && !cfg.sky_head)
@@ -814,7 +830,19 @@ pub fn evaluate(
                 .iter()
                 .map(|i| oracle.encoder.forward(i))
                 .collect();
-            // The Oracle's sky logits are kept for the forecasters that correct them.
+            // The mirrored drive, when averaging over the mirror.
+            let normalised_m: Vec<Tensor> = if mirror_tta {
+                normalised.iter().map(|i| i.flip([-1])).collect()
+            } else {
+                Vec::new()
+            };
+            let feats_m: Vec<Vec<Tensor>> = normalised_m
+                .iter()
+                .map(|i| oracle.encoder.forward(i))
+                .collect();
+            // The Oracle's raw sky logits of each pass are kept for the forecasters that
+            // correct them.
+            let mut oracle_sky_m: Vec<Option<Tensor>> = Vec::new();
             let (oracle_depth, oracle_sky): (Vec<Tensor>, Vec<Option<Tensor>>) = feats
                 .iter()
                 .zip(&normalised)
@@ -826,12 +854,27 @@ pub fn evaluate(
                         .reads_motion_hint()
                         .then(|| frame_motion_hint(&seq, t, 0.0).map(|h| h.unsqueeze(0)))
                         .flatten();
-                    let (logit, sky) =
+                    let (mut logit, sky) =
                         oracle
                             .decoder
                             .forward_parts(f, i, hint.as_ref(), Some(None));
-                    let published =
-                        sky_to_far(&logit, sky.as_ref(), oracle.decoder.sky_threshold());
+                    let mut published_sky = sky.as_ref().map(|s| s.shallow_clone());
+                    if mirror_tta {
+                        let (logit_m, sky_m) = oracle.decoder.forward_parts(
+                            &feats_m[t],
+                            &normalised_m[t],
+                            None,
+                            Some(None),
+                        );
+                        logit = mirror_average(&logit, &logit_m);
+                        published_sky = mirror_average_sky(sky.as_ref(), sky_m.as_ref());
+                        oracle_sky_m.push(sky_m);
+                    }
+                    let published = sky_to_far(
+                        &logit,
+                        published_sky.as_ref(),
+                        oracle.decoder.sky_threshold(),
+                    );
                     (
                         logit_to_depth(&published, cfg.min_depth, cfg.max_depth),
                         sky,
@@ -877,20 +920,35 @@ pub fn evaluate(
             let horizons: std::collections::BTreeSet<usize> = nets.iter().map(|n| n.k).collect();
             for &k in &horizons {
                 let hk = format!("k{k}");
-                let flows: BTreeMap<usize, Vec<Vec<Tensor>>> = nets
-                    .iter()
-                    .filter(|n| n.k == k)
-                    .enumerate()
-                    .map(|(i, net)| {
-                        (
-                            i,
-                            seq.frames
-                                .iter()
-                                .map(|f| net.net.encode_flow(&f.flow.unsqueeze(0)))
-                                .collect(),
-                        )
-                    })
-                    .collect();
+                let encode_flows = |mirrored: bool| -> BTreeMap<usize, Vec<Vec<Tensor>>> {
+                    nets.iter()
+                        .filter(|n| n.k == k)
+                        .enumerate()
+                        .map(|(i, net)| {
+                            (
+                                i,
+                                seq.frames
+                                    .iter()
+                                    .map(|f| {
+                                        let flow = f.flow.unsqueeze(0);
+                                        let flow = if mirrored {
+                                            crate::data::mirror_flow(&flow)
+                                        } else {
+                                            flow
+                                        };
+                                        net.net.encode_flow(&flow)
+                                    })
+                                    .collect(),
+                            )
+                        })
+                        .collect()
+                };
+                let flows = encode_flows(false);
+                let flows_m = if mirror_tta {
+                    encode_flows(true)
+                } else {
+                    BTreeMap::new()
+                };
                 for t in cfg.span() - 1..n.saturating_sub(k) {
                     let Some(gt) = seq.frames[t + k].depth_gt.as_ref() else {
                         continue;
@@ -926,23 +984,37 @@ pub fn evaluate(
                     }
                     let idx = window(&cfg, t);
                     for (i, net) in nets.iter().filter(|n| n.k == k).enumerate() {
-                        let rgb: Vec<Vec<Tensor>> = idx
-                            .iter()
-                            .map(|&j| feats[j].iter().map(|x| x.shallow_clone()).collect())
-                            .collect();
-                        let fl: Vec<Vec<Tensor>> = idx
-                            .iter()
-                            .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
-                            .collect();
-                        let out = net.net.forward(
-                            &rgb,
-                            &fl,
-                            (&normalised[t], oracle_sky[t].as_ref()),
-                            h,
-                            w,
-                        );
-                        let depth =
-                            logit_to_depth(&out.published_logit(), cfg.min_depth, cfg.max_depth);
+                        let pass = |feats: &[Vec<Tensor>],
+                                    flows: &BTreeMap<usize, Vec<Vec<Tensor>>>,
+                                    image: &Tensor,
+                                    sky_t: Option<&Tensor>| {
+                            let rgb: Vec<Vec<Tensor>> = idx
+                                .iter()
+                                .map(|&j| feats[j].iter().map(|x| x.shallow_clone()).collect())
+                                .collect();
+                            let fl: Vec<Vec<Tensor>> = idx
+                                .iter()
+                                .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
+                                .collect();
+                            net.net.forward(&rgb, &fl, (image, sky_t), h, w)
+                        };
+                        let out = pass(&feats, &flows, &normalised[t], oracle_sky[t].as_ref());
+                        let published = if mirror_tta {
+                            let out_m = pass(
+                                &feats_m,
+                                &flows_m,
+                                &normalised_m[t],
+                                oracle_sky_m[t].as_ref(),
+                            );
+                            sky_to_far(
+                                &mirror_average(&out.logit, &out_m.logit),
+                                mirror_average_sky(out.sky.as_ref(), out_m.sky.as_ref()).as_ref(),
+                                out.sky_threshold,
+                            )
+                        } else {
+                            out.published_logit()
+                        };
+                        let depth = logit_to_depth(&published, cfg.min_depth, cfg.max_depth);
                         let label = if net.name == crate::weights::forecaster_name(k) {
                             "defnet".to_string()
                         } else {
@@ -1018,6 +1090,7 @@ pub fn evaluate(
         breakdown,
         sky_thresholds,
         corridor,
+        mirror_tta,
     })
 }
 

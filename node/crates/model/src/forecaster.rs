@@ -3,8 +3,12 @@
 //! window is complete.
 
 use super::config::ModelConfig;
+use super::data::mirror_flow;
 use super::eval::load_forecaster_on;
-use super::nets::{logit_to_depth, normalise, DeFNet, Oracle};
+use super::nets::{
+    logit_to_depth, mirror_average, mirror_average_sky, normalise, sky_to_far, DeFNet,
+    DeFNetOutput, Oracle,
+};
 use super::train::load_oracle_on;
 use super::weights::WeightSet;
 use anyhow::{bail, Result};
@@ -47,12 +51,15 @@ struct Head {
     _vs: nn::VarStore,
 }
 
+/// One frame as one pass of the networks sees it.
 struct Cached {
     /// The normalised image (the decoders' image skip).
     image: Tensor,
     rgb: Vec<Tensor>,
     /// Per head, its flow features.
     flow: Vec<Vec<Tensor>>,
+    /// The same frame mirrored, with [`Forecaster::set_mirror_tta`].
+    mirrored: Option<Box<Cached>>,
 }
 
 /// Streaming depth forecaster over a shared Oracle encoder and one DeFNet head per horizon.
@@ -64,6 +71,7 @@ pub struct Forecaster {
     _oracle_vs: nn::VarStore,
     heads: Vec<Head>,
     cache: VecDeque<Cached>,
+    mirror_tta: bool,
 }
 
 impl Forecaster {
@@ -155,7 +163,22 @@ impl Forecaster {
             _oracle_vs: ovs,
             heads,
             cache: VecDeque::new(),
+            mirror_tta: false,
         }
+    }
+
+    /// Test-time mirror averaging: every frame is also encoded mirrored (image and flow
+    /// flipped left to right), each head forecasts both, and the published logits are the
+    /// mean of the two, flipped back ([`mirror_average`]). Twice the compute; better depth
+    /// for weights trained with `--mirror` (README: "Mirror averaging"). Clears the cache.
+    pub fn set_mirror_tta(&mut self, on: bool) {
+        self.mirror_tta = on;
+        self.cache.clear();
+    }
+
+    /// Whether forecasts average over the mirror.
+    pub fn mirror_tta(&self) -> bool {
+        self.mirror_tta
     }
 
     /// Horizons served, frames.
@@ -176,16 +199,60 @@ impl Forecaster {
 
     fn encode(&self, image: &Tensor, flow: &Tensor) -> Cached {
         let image = normalise(&self.prepare(image));
-        let rgb = self.oracle.encoder.forward(&image);
         let f = self.prepare(flow);
+        let mirrored = self
+            .mirror_tta
+            .then(|| Box::new(self.encode_pass(image.flip([-1]), &mirror_flow(&f))));
+        Cached {
+            mirrored,
+            ..self.encode_pass(image, &f)
+        }
+    }
+
+    fn encode_pass(&self, image: Tensor, flow: &Tensor) -> Cached {
+        let rgb = self.oracle.encoder.forward(&image);
         Cached {
             image,
             rgb,
-            flow: self.heads.iter().map(|h| h.net.encode_flow(&f)).collect(),
+            flow: self.heads.iter().map(|h| h.net.encode_flow(flow)).collect(),
+            mirrored: None,
         }
     }
 
     fn forecast(&self, frames: &[&Cached]) -> Vec<Forecast> {
+        let mirrored: Option<Vec<&Cached>> = frames
+            .iter()
+            .map(|c| c.mirrored.as_deref())
+            .collect::<Option<Vec<_>>>()
+            .filter(|m| !m.is_empty());
+        let outs = self.forecast_pass(frames);
+        let outs_m = mirrored.map(|m| self.forecast_pass(&m));
+        outs.into_iter()
+            .enumerate()
+            .map(|(i, out)| {
+                let published = match &outs_m {
+                    Some(m) => sky_to_far(
+                        &mirror_average(&out.logit, &m[i].logit),
+                        mirror_average_sky(out.sky.as_ref(), m[i].sky.as_ref()).as_ref(),
+                        out.sky_threshold,
+                    ),
+                    None => out.published_logit(),
+                };
+                let depth = logit_to_depth(
+                    &published.to_kind(Kind::Float),
+                    self.config.min_depth,
+                    self.config.max_depth,
+                );
+                Forecast {
+                    k: self.heads[i].k,
+                    depth: depth.squeeze_dim(0).squeeze_dim(0).to_device(Device::Cpu),
+                }
+            })
+            .collect()
+    }
+
+    /// Every head's output for one pass (the frames as given, or all mirrored).
+    fn forecast_pass(&self, frames: &[&Cached]) -> Vec<DeFNetOutput> {
         let (h, w) = (self.config.height, self.config.width);
         // No window, no forecast (both callers pass a full one).
         let Some(last) = frames.last() else {
@@ -216,18 +283,8 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                let out = head
-                    .net
-                    .forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w);
-                let depth = logit_to_depth(
-                    &out.published_logit().to_kind(Kind::Float),
-                    self.config.min_depth,
-                    self.config.max_depth,
-                );
-                Forecast {
-                    k: head.k,
-                    depth: depth.squeeze_dim(0).squeeze_dim(0).to_device(Device::Cpu),
-                }
+                head.net
+                    .forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w)
             })
             .collect()
     }
@@ -300,5 +357,58 @@ fn cast(vs: &mut nn::VarStore, precision: Precision) {
         Precision::F32 => {}
         Precision::F16 => vs.half(),
         Precision::Bf16 => vs.bfloat16(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The largest gap between a depth map (H x W) and its mirror image, metres.
+    fn asymmetry(depth: &Tensor) -> f64 {
+        (depth - depth.flip([-1])).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn mirror_averaging_makes_the_forecast_of_a_mirror_symmetric_drive_symmetric() {
+        tch::manual_seed(11);
+        let cfg = ModelConfig::tiny(0);
+        let opts = (Kind::Float, Device::Cpu);
+        // A drive that is its own mirror image: images and flow symmetric about the centre.
+        let window: Vec<(Tensor, Tensor)> = (0..cfg.window)
+            .map(|_| {
+                let image = Tensor::rand([3, 64, 128], opts);
+                let flow = Tensor::randn([2, 64, 128], opts);
+                (
+                    (&image + image.flip([-1])) * 0.5,
+                    (&flow + mirror_flow(&flow)) * 0.5,
+                )
+            })
+            .collect();
+        let mut f = Forecaster::untrained(&cfg, &[5], Device::Cpu, Precision::F32).unwrap();
+        // Random networks are not mirror-symmetric, so one pass is not either.
+        let single = f.forecast_window(&window);
+        assert!(asymmetry(&single[0].depth) > 1e-3);
+        f.set_mirror_tta(true);
+        assert!(f.mirror_tta());
+        let averaged = f.forecast_window(&window);
+        assert_eq!(averaged[0].depth.size(), vec![64, 128]);
+        assert!(
+            asymmetry(&averaged[0].depth) < 1e-4,
+            "{}",
+            asymmetry(&averaged[0].depth)
+        );
+        // And the streaming cache holds both passes: it forecasts the same.
+        for (image, flow) in &window {
+            for _ in 0..cfg.stride {
+                f.observe(image, flow);
+            }
+        }
+        let streamed = f.forecast_latest();
+        let diff = (&streamed[0].depth - &averaged[0].depth)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 1e-5, "{diff}");
     }
 }

@@ -366,6 +366,21 @@ impl DepthDecoder {
     }
 }
 
+/// The mean of a logit (B x C x H x W) and the same network's logit on the mirrored input,
+/// flipped back: test-time mirror averaging (monodepth2's post-processing, without its
+/// edge ramp).
+pub fn mirror_average(logit: &Tensor, mirrored: &Tensor) -> Tensor {
+    (logit + mirrored.flip([-1])) * 0.5
+}
+
+/// [`mirror_average`] of two passes' sky logits, where both passes have one.
+pub fn mirror_average_sky(sky: Option<&Tensor>, mirrored: Option<&Tensor>) -> Option<Tensor> {
+    match (sky, mirrored) {
+        (Some(a), Some(b)) => Some(mirror_average(a, b)),
+        (a, _) => a.map(|a| a.shallow_clone()),
+    }
+}
+
 /// Disparity logit -> depth in metres (monodepth2's mapping of a sigmoid to [min, max] depth).
 pub fn logit_to_depth(logit: &Tensor, min_depth: f64, max_depth: f64) -> Tensor {
     let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);

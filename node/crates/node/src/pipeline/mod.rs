@@ -80,6 +80,7 @@ pub fn load_backend(p: &NodeParams) -> Result<Backend> {
     let weights = p.weight_set();
     let mut forecaster = Forecaster::load(&weights, &p.horizons, device, p.precision)
         .with_context(|| format!("loading weights from {weights}"))?;
+    forecaster.set_mirror_tta(p.mirror_tta);
     let (w0, s0) = (forecaster.config.window, forecaster.config.stride);
     let window = if p.window == 0 { w0 } else { p.window };
     let stride = if p.stride == 0 { s0 } else { p.stride };

@@ -397,6 +397,11 @@ pub struct NodeParams {
     /// core). 1 by default: on 2 cores, two model threads competing with DDS doubled the
     /// live node's latency (README, The node: Benchmark).
     pub cpu_threads: usize,
+    /// Test-time mirror averaging: the networks also run on every frame mirrored and the
+    /// published depth is the mean of both passes' logits. Twice the model's compute, so off
+    /// by default (on 2 CPU cores it cannot keep 10 Hz); it helps weights trained with
+    /// `--mirror` most (README: "Mirror averaging").
+    pub mirror_tta: bool,
     /// Forecast horizons, frames; each needs its weights.
     pub horizons: Vec<usize>,
     /// Past frames per window; 0 takes the weights' value.
@@ -443,6 +448,7 @@ impl Default for NodeParams {
             device: DeviceParam::Auto,
             precision: Precision::F32,
             cpu_threads: 1,
+            mirror_tta: false,
             horizons: vec![5, 10],
             window: 0,
             stride: 0,
