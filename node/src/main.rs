@@ -653,6 +653,10 @@ struct TrainArgs {
     /// Oracle encoder's features of frame t+k, per level; 0 turns it off).
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_FEATURE_LOSS)]
     feature_loss: f64,
+    /// Forecast stage: distil from the Oracle averaged over the mirror (frame t+k and its
+    /// mirror image), as `eval --mirror-tta` scores it.
+    #[arg(long)]
+    distill_mirror: bool,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -759,6 +763,7 @@ fn train(args: TrainArgs) -> Result<()> {
             o.steps = args.forecast_steps.unwrap_or(args.steps);
             o.distill = args.distill;
             o.feature_loss = args.feature_loss;
+            o.distill_mirror = args.distill_mirror;
             o.init = args.init.as_ref().map(|dir| {
                 dir.join(format!(
                     "{}{}.{}",

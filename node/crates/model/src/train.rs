@@ -9,7 +9,9 @@ use super::losses::{
     far_prior, logit_prior, near_bound, pose_consistency, pyramid_photometric_loss, sky_bce,
     smoothness, LossWeights, Views,
 };
-use super::nets::{logit_to_depth, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH};
+use super::nets::{
+    logit_to_depth, mirror_average, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH,
+};
 use super::pose::{PoseNet, PoseNetOptions};
 use crate::weights::WeightFile;
 use anyhow::{Context, Result};
@@ -178,6 +180,11 @@ pub struct TrainOptions {
     /// of the observed frame t+k (self-supervised like the distillation).
     #[serde(default)]
     pub feature_loss: f64,
+    /// Forecast stage: the distillation's teacher is the Oracle averaged over the mirror
+    /// ([`crate::nets::mirror_average`] of frame t+k and of its mirror image), the better
+    /// depth that `--mirror-tta` measures. Files from before it: the single pass.
+    #[serde(default)]
+    pub distill_mirror: bool,
     /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
     /// topic, or DIS on their images with the node's default settings (`flow.*`).
     /// Files from before it: the topic.
@@ -362,6 +369,7 @@ impl TrainOptions {
             } else {
                 0.0
             },
+            distill_mirror: false,
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
@@ -1260,8 +1268,14 @@ pub fn train(
                     let future = normalise(&future);
                     let teacher_feats = tch::no_grad(|| oracle.encoder.forward(&future));
                     if opt.distill > 0.0 {
-                        let teacher =
-                            tch::no_grad(|| oracle.decoder.forward(&teacher_feats, &future));
+                        let teacher = tch::no_grad(|| {
+                            distillation_teacher(
+                                &oracle,
+                                &teacher_feats,
+                                &future,
+                                opt.distill_mirror,
+                            )
+                        });
                         loss += (&out.logit - teacher).abs().mean(Kind::Float) * opt.distill;
                     }
                     if opt.feature_loss > 0.0 {
@@ -1488,6 +1502,24 @@ pub fn train_plan(
     Ok(trained)
 }
 
+/// The distillation's target: the Oracle's disparity logit of the (normalised) frame t+k,
+/// `feats` its encoder's features; with `mirror`, averaged with the Oracle on the mirror image
+/// ([`mirror_average`]).
+fn distillation_teacher(
+    oracle: &Oracle,
+    feats: &[Tensor],
+    future: &Tensor,
+    mirror: bool,
+) -> Tensor {
+    let single = oracle.decoder.forward(feats, future);
+    if !mirror {
+        return single;
+    }
+    let mirrored = future.flip([-1]);
+    let mirrored_feats = oracle.encoder.forward(&mirrored);
+    mirror_average(&single, &oracle.decoder.forward(&mirrored_feats, &mirrored))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1558,6 +1590,22 @@ mod tests {
     /// the mirrored depth, has the loss of the sample itself, every term included (the wide
     /// baseline, the road bound, the flow consistency). So `mirror` adds samples of the same
     /// objective, not a different one.
+    #[test]
+    fn the_mirror_averaged_teacher_of_a_symmetric_frame_is_symmetric() {
+        tch::manual_seed(12);
+        let cfg = ModelConfig::tiny(0);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let oracle = Oracle::new(&vs.root(), &cfg);
+        let image = Tensor::rand([1, 3, 64, 128], (Kind::Float, tch::Device::Cpu));
+        let image = normalise(&((&image + image.flip([-1])) * 0.5));
+        let feats = oracle.encoder.forward(&image);
+        let asymmetry = |t: &Tensor| (t - t.flip([-1])).abs().max().double_value(&[]);
+        let single = distillation_teacher(&oracle, &feats, &image, false);
+        let averaged = distillation_teacher(&oracle, &feats, &image, true);
+        assert!(asymmetry(&single) > 1e-4, "{}", asymmetry(&single));
+        assert!(asymmetry(&averaged) < 1e-5, "{}", asymmetry(&averaged));
+    }
+
     #[test]
     fn a_mirrored_sample_has_the_loss_of_the_sample() {
         tch::manual_seed(11);
