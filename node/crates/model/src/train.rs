@@ -1586,10 +1586,6 @@ mod tests {
         assert_eq!(chain_steps(6, 4), vec![(6, 5), (5, 4)]);
     }
 
-    /// The view synthesis is blind to a mirror: a sample of the mirrored drive, scored with
-    /// the mirrored depth, has the loss of the sample itself, every term included (the wide
-    /// baseline, the road bound, the flow consistency). So `mirror` adds samples of the same
-    /// objective, not a different one.
     #[test]
     fn the_mirror_averaged_teacher_of_a_symmetric_frame_is_symmetric() {
         tch::manual_seed(12);
@@ -1606,6 +1602,10 @@ mod tests {
         assert!(asymmetry(&averaged) < 1e-5, "{}", asymmetry(&averaged));
     }
 
+    /// The view synthesis is blind to a mirror: a sample of the mirrored drive, scored with
+    /// the mirrored depth, has the loss of the sample itself, every term included (the wide
+    /// baseline, the road bound, the flow consistency). So `mirror` adds samples of the same
+    /// objective, not a different one.
     #[test]
     fn a_mirrored_sample_has_the_loss_of_the_sample() {
         tch::manual_seed(11);
