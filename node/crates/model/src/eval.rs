@@ -1006,11 +1006,7 @@ pub fn evaluate(
                                 &normalised_m[t],
                                 oracle_sky_m[t].as_ref(),
                             );
-                            sky_to_far(
-                                &mirror_average(&out.logit, &out_m.logit),
-                                mirror_average_sky(out.sky.as_ref(), out_m.sky.as_ref()).as_ref(),
-                                out.sky_threshold,
-                            )
+                            out.published_logit_mirror_averaged(&out_m)
                         } else {
                             out.published_logit()
                         };

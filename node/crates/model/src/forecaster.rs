@@ -5,10 +5,7 @@
 use super::config::ModelConfig;
 use super::data::mirror_flow;
 use super::eval::load_forecaster_on;
-use super::nets::{
-    logit_to_depth, mirror_average, mirror_average_sky, normalise, sky_to_far, DeFNet,
-    DeFNetOutput, Oracle,
-};
+use super::nets::{logit_to_depth, normalise, DeFNet, DeFNetOutput, Oracle};
 use super::train::load_oracle_on;
 use super::weights::WeightSet;
 use anyhow::{bail, Result};
@@ -231,11 +228,7 @@ impl Forecaster {
             .enumerate()
             .map(|(i, out)| {
                 let published = match &outs_m {
-                    Some(m) => sky_to_far(
-                        &mirror_average(&out.logit, &m[i].logit),
-                        mirror_average_sky(out.sky.as_ref(), m[i].sky.as_ref()).as_ref(),
-                        out.sky_threshold,
-                    ),
+                    Some(m) => out.published_logit_mirror_averaged(&m[i]),
                     None => out.published_logit(),
                 };
                 let depth = logit_to_depth(

@@ -831,6 +831,17 @@ impl DeFNetOutput {
     pub fn published_logit(&self) -> Tensor {
         sky_to_far(&self.logit, self.sky.as_ref(), self.sky_threshold)
     }
+
+    /// The published disparity logit averaged over the mirror: `mirrored` is the same
+    /// network's output on the mirrored window, its disparity and sky logits are averaged
+    /// with these ([`mirror_average`]), then [`sky_to_far`] at this output's threshold.
+    pub fn published_logit_mirror_averaged(&self, mirrored: &DeFNetOutput) -> Tensor {
+        sky_to_far(
+            &mirror_average(&self.logit, &mirrored.logit),
+            mirror_average_sky(self.sky.as_ref(), mirrored.sky.as_ref()).as_ref(),
+            self.sky_threshold,
+        )
+    }
 }
 
 impl DeFNet {
