@@ -493,7 +493,8 @@ struct EvalArgs {
     #[command(flatten)]
     corridor: CorridorArgs,
     /// Test-time mirror averaging: every network also runs on the mirrored drive and its
-    /// logits are averaged with the flipped-back result (twice the compute; not in the node).
+    /// logits are averaged with the flipped-back result (twice the compute; the node's
+    /// `mirror_tta` parameter does the same).
     #[arg(long)]
     mirror_tta: bool,
 }
