@@ -658,6 +658,10 @@ struct TrainArgs {
     /// mirror image), as `eval --mirror-tta` scores it.
     #[arg(long)]
     distill_mirror: bool,
+    /// Forecast stage: the forecasters also read the ego-motion over their window (the
+    /// odometry's relative poses, as the node gets them from /tf); needs odometry poses.
+    #[arg(long)]
+    ego_motion: bool,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -765,6 +769,7 @@ fn train(args: TrainArgs) -> Result<()> {
             o.distill = args.distill;
             o.feature_loss = args.feature_loss;
             o.distill_mirror = args.distill_mirror;
+            o.ego_motion = args.ego_motion;
             o.init = args.init.as_ref().map(|dir| {
                 dir.join(format!(
                     "{}{}.{}",

@@ -91,6 +91,14 @@ pub struct ModelConfig {
     /// model, and files from before it.
     #[serde(default)]
     pub motion_hint: bool,
+    /// A forecaster also reads the ego-motion between its window frames (odometry from
+    /// `/tf`, which every driving stack has; [`crate::data::ego_motion`]): per recurrent step
+    /// the relative pose of the previous window frame to this one, as six numbers added to
+    /// the step's input through a zero-initialised linear layer per level, so a forecaster
+    /// grown from one without it computes what that one did. Off: the paper's model, and
+    /// files from before it.
+    #[serde(default)]
+    pub ego_motion: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -129,6 +137,7 @@ impl ModelConfig {
             sky_threshold: 0.0,
             sky_residual: false,
             motion_hint: false,
+            ego_motion: false,
         }
     }
 
@@ -159,6 +168,7 @@ impl ModelConfig {
             sky_threshold: 0.0,
             sky_residual: false,
             motion_hint: false,
+            ego_motion: false,
         }
     }
 

@@ -304,6 +304,36 @@ pub fn pose_tensor(p: &Isometry3<f64>) -> Tensor {
     Tensor::from_slice(&v).view([4, 4])
 }
 
+/// How [`ego_motion_of`] scales a rotation (radians): to a range like the translation's
+/// metres at driving speeds over a window stride.
+pub const EGO_ROTATION_SCALE: f64 = 10.0;
+
+/// The ego-motion a forecaster with [`ModelConfig::ego_motion`] reads, for window frames
+/// with camera poses `T_world_camera` (oldest first): a `window x 6` tensor (f32) whose row
+/// `w` is `T_(w-1)_w` (frame w's camera in frame w-1's: translation in metres, x right, y
+/// down, z forward, then the rotation's axis times its angle in radians, times
+/// [`EGO_ROTATION_SCALE`]); row 0 is zeros (no step before the window).
+pub fn ego_motion_of(poses: &[Isometry3<f64>]) -> Tensor {
+    let mut v = vec![0f32; poses.len() * 6];
+    for (w, pair) in poses.windows(2).enumerate() {
+        let rel = pair[0].inverse() * pair[1];
+        let t = rel.translation.vector;
+        let r = rel.rotation.scaled_axis() * EGO_ROTATION_SCALE;
+        let row = &mut v[(w + 1) * 6..(w + 2) * 6];
+        for i in 0..3 {
+            row[i] = t[i] as f32;
+            row[3 + i] = r[i] as f32;
+        }
+    }
+    Tensor::from_slice(&v).view([poses.len() as i64, 6])
+}
+
+/// [`ego_motion_of`] for the window frames `idx` of `seq`; `None` when one has no pose.
+pub fn ego_motion(seq: &Sequence, idx: &[usize]) -> Option<Tensor> {
+    let poses: Option<Vec<Isometry3<f64>>> = idx.iter().map(|&i| seq.frames[i].pose).collect();
+    Some(ego_motion_of(&poses?))
+}
+
 /// Window frame indices (oldest first) ending at `t`.
 pub fn window(cfg: &ModelConfig, t: usize) -> Vec<usize> {
     (0..cfg.window)
@@ -326,6 +356,36 @@ mod tests {
 
     fn to_tensor(p: &Isometry3<f64>) -> Tensor {
         pose_tensor(p).unsqueeze(0)
+    }
+
+    #[test]
+    fn ego_motion_is_each_frame_in_the_one_before_it() {
+        // A camera turning left at 0.05 rad a step while it drives 2 m a step forward
+        // (camera z), starting from an arbitrary pose in the world.
+        let step = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 2.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, -0.05, 0.0)),
+        );
+        let mut poses = vec![pose()];
+        for _ in 0..3 {
+            let last = poses[poses.len() - 1];
+            poses.push(last * step);
+        }
+        let e = ego_motion_of(&poses);
+        assert_eq!(e.size(), [4, 6]);
+        let row = |w: i64| Vec::<f32>::try_from(e.get(w)).expect("a row");
+        assert_eq!(row(0), vec![0.0; 6]);
+        for w in 1..4 {
+            let r = row(w);
+            let want = [0.0, 0.0, 2.0, 0.0, -0.05 * EGO_ROTATION_SCALE as f32, 0.0];
+            for (a, b) in r.iter().zip(want) {
+                assert!((a - b).abs() < 1e-5, "row {w}: {r:?}, want {want:?}");
+            }
+        }
+        // Moving the whole drive in the world changes nothing.
+        let moved: Vec<_> = poses.iter().map(|p| step.inverse() * pose() * p).collect();
+        let d = (ego_motion_of(&moved) - &e).abs().max().double_value(&[]);
+        assert!(d < 1e-5, "{d}");
     }
 
     #[test]

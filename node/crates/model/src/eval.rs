@@ -14,7 +14,7 @@ use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
 use super::train::{frame_motion_hint, load_checkpoint, load_oracle, PoseSource};
 use crate::weights::{resolve_sky_thresholds, SkyThreshold, WeightFile};
-use anyhow::Result;
+use anyhow::{Context, Result};
 use defnet_msgs::planning::Corridor;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -983,11 +983,48 @@ pub fn evaluate(
                         }
                     }
                     let idx = window(&cfg, t);
+                    // The window's ego-motion, for forecasters that read it (and mirrored
+                    // with the drive for the mirrored pass).
+                    let ego_of = |mirrored: bool| -> Result<Tensor> {
+                        let poses: Option<Vec<_>> = idx
+                            .iter()
+                            .map(|&j| {
+                                seq.frames[j].pose.map(|p| {
+                                    if mirrored {
+                                        crate::data::mirror_pose(&p)
+                                    } else {
+                                        p
+                                    }
+                                })
+                            })
+                            .collect();
+                        let poses = poses.with_context(|| {
+                            format!(
+                                "{}: a forecaster reads the ego-motion, but frame {t}'s window \
+                                 has a frame without a camera pose on /tf",
+                                bag.display()
+                            )
+                        })?;
+                        Ok(crate::data::ego_motion_of(&poses).unsqueeze(0))
+                    };
                     for (i, net) in nets.iter().filter(|n| n.k == k).enumerate() {
+                        let (ego, ego_m) = if net.net.reads_ego_motion() {
+                            (
+                                Some(ego_of(false)?),
+                                if mirror_tta {
+                                    Some(ego_of(true)?)
+                                } else {
+                                    None
+                                },
+                            )
+                        } else {
+                            (None, None)
+                        };
                         let pass = |feats: &[Vec<Tensor>],
                                     flows: &BTreeMap<usize, Vec<Vec<Tensor>>>,
                                     image: &Tensor,
-                                    sky_t: Option<&Tensor>| {
+                                    sky_t: Option<&Tensor>,
+                                    ego: Option<&Tensor>| {
                             let rgb: Vec<Vec<Tensor>> = idx
                                 .iter()
                                 .map(|&j| feats[j].iter().map(|x| x.shallow_clone()).collect())
@@ -996,15 +1033,23 @@ pub fn evaluate(
                                 .iter()
                                 .map(|&j| flows[&i][j].iter().map(|x| x.shallow_clone()).collect())
                                 .collect();
-                            net.net.forward(&rgb, &fl, (image, sky_t), h, w)
+                            net.net
+                                .forward_with_ego(&rgb, &fl, (image, sky_t), ego, h, w)
                         };
-                        let out = pass(&feats, &flows, &normalised[t], oracle_sky[t].as_ref());
+                        let out = pass(
+                            &feats,
+                            &flows,
+                            &normalised[t],
+                            oracle_sky[t].as_ref(),
+                            ego.as_ref(),
+                        );
                         let published = if mirror_tta {
                             let out_m = pass(
                                 &feats_m,
                                 &flows_m,
                                 &normalised_m[t],
                                 oracle_sky_m[t].as_ref(),
+                                ego_m.as_ref(),
                             );
                             out.published_logit_mirror_averaged(&out_m)
                         } else {

@@ -3,12 +3,13 @@
 //! window is complete.
 
 use super::config::ModelConfig;
-use super::data::mirror_flow;
+use super::data::{ego_motion_of, mirror_flow, mirror_pose};
 use super::eval::load_forecaster_on;
 use super::nets::{logit_to_depth, normalise, DeFNet, DeFNetOutput, Oracle};
 use super::train::load_oracle_on;
 use super::weights::WeightSet;
 use anyhow::{bail, Result};
+use nalgebra::Isometry3;
 use std::collections::VecDeque;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -57,6 +58,9 @@ struct Cached {
     flow: Vec<Vec<Tensor>>,
     /// The same frame mirrored, with [`Forecaster::set_mirror_tta`].
     mirrored: Option<Box<Cached>>,
+    /// The camera's pose `T_world_camera` (mirrored with the frame), for heads that read the
+    /// ego-motion.
+    pose: Option<Isometry3<f64>>,
 }
 
 /// Streaming depth forecaster over a shared Oracle encoder and one DeFNet head per horizon.
@@ -194,26 +198,37 @@ impl Forecaster {
             .unsqueeze(0)
     }
 
-    fn encode(&self, image: &Tensor, flow: &Tensor) -> Cached {
+    fn encode(&self, image: &Tensor, flow: &Tensor, pose: Option<Isometry3<f64>>) -> Cached {
         let image = normalise(&self.prepare(image));
         let f = self.prepare(flow);
-        let mirrored = self
-            .mirror_tta
-            .then(|| Box::new(self.encode_pass(image.flip([-1]), &mirror_flow(&f))));
+        let mirrored = self.mirror_tta.then(|| {
+            Box::new(self.encode_pass(
+                image.flip([-1]),
+                &mirror_flow(&f),
+                pose.as_ref().map(mirror_pose),
+            ))
+        });
         Cached {
             mirrored,
-            ..self.encode_pass(image, &f)
+            ..self.encode_pass(image, &f, pose)
         }
     }
 
-    fn encode_pass(&self, image: Tensor, flow: &Tensor) -> Cached {
+    fn encode_pass(&self, image: Tensor, flow: &Tensor, pose: Option<Isometry3<f64>>) -> Cached {
         let rgb = self.oracle.encoder.forward(&image);
         Cached {
             image,
             rgb,
             flow: self.heads.iter().map(|h| h.net.encode_flow(flow)).collect(),
             mirrored: None,
+            pose,
         }
+    }
+
+    /// Whether a head reads the ego-motion ([`ModelConfig::ego_motion`]): frames then need
+    /// their camera pose ([`Forecaster::observe_posed`]), or that head makes no forecast.
+    pub fn reads_ego_motion(&self) -> bool {
+        self.heads.iter().any(|h| h.net.reads_ego_motion())
     }
 
     fn forecast(&self, frames: &[&Cached]) -> Vec<Forecast> {
@@ -226,9 +241,11 @@ impl Forecaster {
         let outs_m = mirrored.map(|m| self.forecast_pass(&m));
         outs.into_iter()
             .enumerate()
-            .map(|(i, out)| {
-                let published = match &outs_m {
-                    Some(m) => out.published_logit_mirror_averaged(&m[i]),
+            .filter_map(|(i, out)| {
+                let out = out?;
+                let published = match outs_m.as_ref().map(|m| m[i].as_ref()) {
+                    Some(Some(m)) => out.published_logit_mirror_averaged(m),
+                    Some(None) => return None,
                     None => out.published_logit(),
                 };
                 let depth = logit_to_depth(
@@ -236,16 +253,17 @@ impl Forecaster {
                     self.config.min_depth,
                     self.config.max_depth,
                 );
-                Forecast {
+                Some(Forecast {
                     k: self.heads[i].k,
                     depth: depth.squeeze_dim(0).squeeze_dim(0).to_device(Device::Cpu),
-                }
+                })
             })
             .collect()
     }
 
-    /// Every head's output for one pass (the frames as given, or all mirrored).
-    fn forecast_pass(&self, frames: &[&Cached]) -> Vec<DeFNetOutput> {
+    /// Every head's output for one pass (the frames as given, or all mirrored); `None` for a
+    /// head that reads the ego-motion when a frame has no pose.
+    fn forecast_pass(&self, frames: &[&Cached]) -> Vec<Option<DeFNetOutput>> {
         let (h, w) = (self.config.height, self.config.width);
         // No window, no forecast (both callers pass a full one).
         let Some(last) = frames.last() else {
@@ -276,8 +294,26 @@ impl Forecaster {
                     .iter()
                     .map(|c| c.flow[i].iter().map(|t| t.shallow_clone()).collect())
                     .collect();
-                head.net
-                    .forward(&rgb, &flow, (latest, sky_t.as_ref()), h, w)
+                let ego = if head.net.reads_ego_motion() {
+                    let poses: Vec<Isometry3<f64>> =
+                        frames.iter().map(|c| c.pose).collect::<Option<_>>()?;
+                    Some(
+                        ego_motion_of(&poses)
+                            .unsqueeze(0)
+                            .to_device(self.device)
+                            .to_kind(self.precision.kind()),
+                    )
+                } else {
+                    None
+                };
+                Some(head.net.forward_with_ego(
+                    &rgb,
+                    &flow,
+                    (latest, sky_t.as_ref()),
+                    ego.as_ref(),
+                    h,
+                    w,
+                ))
             })
             .collect()
     }
@@ -292,8 +328,14 @@ impl Forecaster {
     /// Encodes frame t into the cache without forecasting (when the caller is behind and
     /// only wants the newest window forecast).
     pub fn observe(&mut self, image: &Tensor, flow: &Tensor) {
+        self.observe_posed(image, flow, None)
+    }
+
+    /// [`Forecaster::observe`] with the camera's pose `T_world_camera` at frame t (from
+    /// `/tf`; metres), which heads that read the ego-motion need.
+    pub fn observe_posed(&mut self, image: &Tensor, flow: &Tensor, pose: Option<Isometry3<f64>>) {
         tch::no_grad(|| {
-            let c = self.encode(image, flow);
+            let c = self.encode(image, flow, pose);
             self.cache.push_back(c);
             while self.cache.len() > self.config.span() {
                 self.cache.pop_front();
@@ -329,10 +371,14 @@ impl Forecaster {
         self.cache.clear();
     }
 
-    /// Forecasts from a full window (oldest first) without the cache: every frame encoded anew.
+    /// Forecasts from a full window (oldest first) without the cache: every frame encoded anew
+    /// (without poses: heads that read the ego-motion make no forecast here).
     pub fn forecast_window(&self, frames: &[(Tensor, Tensor)]) -> Vec<Forecast> {
         tch::no_grad(|| {
-            let encoded: Vec<Cached> = frames.iter().map(|(i, f)| self.encode(i, f)).collect();
+            let encoded: Vec<Cached> = frames
+                .iter()
+                .map(|(i, f)| self.encode(i, f, None))
+                .collect();
             self.forecast(&encoded.iter().collect::<Vec<_>>())
         })
     }
@@ -403,5 +449,42 @@ mod tests {
             .max()
             .double_value(&[]);
         assert!(diff < 1e-5, "{diff}");
+    }
+
+    #[test]
+    fn a_head_that_reads_the_ego_motion_forecasts_only_with_every_windows_pose() {
+        tch::manual_seed(12);
+        let cfg = ModelConfig {
+            ego_motion: true,
+            ..ModelConfig::tiny(0)
+        };
+        let opts = (Kind::Float, Device::Cpu);
+        let mut f = Forecaster::untrained(&cfg, &[5, 10], Device::Cpu, Precision::F32).unwrap();
+        assert!(f.reads_ego_motion());
+        let pose = |i: usize| {
+            Isometry3::translation(0.0, 0.0, i as f64) // 1 m a frame forward
+        };
+        for mirror in [false, true] {
+            f.set_mirror_tta(mirror);
+            let span = cfg.span();
+            for i in 0..span {
+                let (image, flow) = (
+                    Tensor::rand([3, 64, 128], opts),
+                    Tensor::randn([2, 64, 128], opts),
+                );
+                // The oldest window frame has no pose: no forecast.
+                f.observe_posed(&image, &flow, (i > 0).then(|| pose(i)));
+            }
+            assert!(f.ready());
+            assert!(f.forecast_latest().is_empty(), "mirror {mirror}");
+            // One frame more: the window (t-9, t-6, t-3, t) starts past the pose-less frame.
+            let (image, flow) = (
+                Tensor::rand([3, 64, 128], opts),
+                Tensor::randn([2, 64, 128], opts),
+            );
+            f.observe_posed(&image, &flow, Some(pose(span)));
+            let ks: Vec<usize> = f.forecast_latest().iter().map(|x| x.k).collect();
+            assert_eq!(ks, vec![5, 10], "mirror {mirror}");
+        }
     }
 }

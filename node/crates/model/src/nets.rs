@@ -564,6 +564,9 @@ pub struct RgbForecaster {
     /// Warp-then-refine: per level a zero-initialised conv from the hidden state (and the
     /// upsampled coarser displacement) to a residual displacement, pixels of that level.
     displace: Option<Vec<nn::Conv2D>>,
+    /// Ego-motion input ([`ModelConfig::ego_motion`]): per level a zero-initialised linear
+    /// layer from a window step's six ego-motion numbers to an offset of that step's input.
+    ego: Option<Vec<nn::Linear>>,
     hidden: Vec<i64>,
 }
 
@@ -615,19 +618,51 @@ impl RgbForecaster {
             cells,
             project,
             displace,
+            ego: None,
             hidden: hidden.to_vec(),
         }
     }
 
+    /// Adds the ego-motion input: zero at the start, so the forecast is unchanged until it
+    /// trains.
+    pub fn with_ego_motion(mut self, p: nn::Path) -> Self {
+        let zero = nn::LinearConfig {
+            ws_init: nn::Init::Const(0.0),
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        };
+        self.ego = Some(
+            self.hidden
+                .iter()
+                .enumerate()
+                .map(|(l, &h)| nn::linear(&p / format!("ego{l}"), EGO_MOTION_DIM, h, zero))
+                .collect(),
+        );
+        self
+    }
+
+    /// Whether this block reads the ego-motion.
+    pub fn reads_ego_motion(&self) -> bool {
+        self.ego.is_some()
+    }
+
     /// `frames[τ][l]`: features of window frame τ (oldest first) at level l. Returns the
     /// forecast feature of every level.
-    pub fn forward(&self, frames: &[Vec<Tensor>]) -> Vec<Tensor> {
+    ///
+    /// `ego`: B x window x 6, [`crate::data::ego_motion_of`] of the window, read where the
+    /// block has the ego-motion input (`None` leaves that input out).
+    pub fn forward(&self, frames: &[Vec<Tensor>], ego: Option<&Tensor>) -> Vec<Tensor> {
         let n = self.cells.len();
         let last = &frames[frames.len() - 1];
         let mut hidden: Vec<Option<Tensor>> = (0..n).map(|_| None).collect();
-        for feats in frames {
+        for (step, feats) in frames.iter().enumerate() {
             for l in (0..n).rev() {
-                let x = self.reduce[l].forward(&feats[l]).elu();
+                let mut x = self.reduce[l].forward(&feats[l]).elu();
+                if let (Some(layers), Some(ego)) = (&self.ego, ego) {
+                    let s = x.size();
+                    let e = layers[l].forward(&ego.select(1, step as i64).to_kind(x.kind()));
+                    x = x + e.view([s[0], s[1], 1, 1]);
+                }
                 let s = x.size();
                 let h = hidden[l].take().unwrap_or_else(|| {
                     Tensor::zeros([s[0], self.hidden[l], s[2], s[3]], (x.kind(), x.device()))
@@ -669,6 +704,9 @@ impl RgbForecaster {
         out
     }
 }
+
+/// Numbers per window step of the ego-motion input ([`crate::data::ego_motion_of`]).
+pub const EGO_MOTION_DIM: i64 = 6;
 
 /// Flow forecasting block: one ConvLSTM per level over the window's flow features, then a 1x1 conv.
 #[derive(Debug)]
@@ -848,12 +886,19 @@ impl DeFNet {
     pub fn new(p: &nn::Path, cfg: &ModelConfig, use_flow: bool) -> Self {
         DeFNet {
             flow_encoder: PyramidEncoder::new(p / "flow_encoder", 2, &cfg.flow_channels),
-            rgb_forecaster: RgbForecaster::with_warp(
-                p / "rgb_forecaster",
-                &cfg.rgb_channels,
-                &cfg.hidden_channels,
-                cfg.warp_refine,
-            ),
+            rgb_forecaster: {
+                let f = RgbForecaster::with_warp(
+                    p / "rgb_forecaster",
+                    &cfg.rgb_channels,
+                    &cfg.hidden_channels,
+                    cfg.warp_refine,
+                );
+                if cfg.ego_motion {
+                    f.with_ego_motion(p / "rgb_forecaster")
+                } else {
+                    f
+                }
+            },
             flow_forecaster: FlowForecaster::new(p / "flow_forecaster", &cfg.flow_channels),
             depth_decoder: DepthDecoder::with_sky(
                 p / "depth_decoder",
@@ -894,11 +939,31 @@ impl DeFNet {
         &self,
         rgb: &[Vec<Tensor>],
         flow: &[Vec<Tensor>],
-        (image_t, sky_t): (&Tensor, Option<&Tensor>),
+        frame_t: (&Tensor, Option<&Tensor>),
         height: i64,
         width: i64,
     ) -> DeFNetOutput {
-        let feats = self.rgb_forecaster.forward(rgb);
+        self.forward_with_ego(rgb, flow, frame_t, None, height, width)
+    }
+
+    /// Whether this forecaster reads the ego-motion ([`ModelConfig::ego_motion`]); its
+    /// callers then pass it to [`DeFNet::forward_with_ego`].
+    pub fn reads_ego_motion(&self) -> bool {
+        self.rgb_forecaster.reads_ego_motion()
+    }
+
+    /// [`DeFNet::forward`] with the window's ego-motion (B x window x 6,
+    /// [`crate::data::ego_motion_of`]) for a forecaster that reads it.
+    pub fn forward_with_ego(
+        &self,
+        rgb: &[Vec<Tensor>],
+        flow: &[Vec<Tensor>],
+        (image_t, sky_t): (&Tensor, Option<&Tensor>),
+        ego: Option<&Tensor>,
+        height: i64,
+        width: i64,
+    ) -> DeFNetOutput {
+        let feats = self.rgb_forecaster.forward(rgb, ego);
         let (logit, sky) = self
             .depth_decoder
             .forward_parts(&feats, image_t, None, Some(sky_t));
@@ -954,6 +1019,64 @@ mod tests {
         // A higher threshold keeps the surface.
         let kept = sky_to_far(&logit, Some(&sky), 1.0);
         assert_eq!(kept.double_value(&[0]), 1.5);
+    }
+
+    #[test]
+    fn an_ego_motion_forecaster_starts_as_the_one_without_and_then_reads_it() {
+        tch::manual_seed(4);
+        let cfg = ModelConfig::tiny(5);
+        let with = ModelConfig {
+            ego_motion: true,
+            ..cfg.clone()
+        };
+        let dev = tch::Device::Cpu;
+        let (vs_a, vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
+        let a = DeFNet::new(&vs_a.root(), &cfg, true);
+        let b = DeFNet::new(&vs_b.root(), &with, true);
+        assert!(!a.reads_ego_motion() && b.reads_ego_motion());
+        // b holds a's variables and the ego layers (weight and bias per level).
+        let mut vs_b = vs_b;
+        vs_b.copy(&vs_a).expect_err("b has variables that a lacks");
+        let named_a = vs_a.variables();
+        tch::no_grad(|| {
+            for (name, mut v) in vs_b.variables() {
+                if let Some(src) = named_a.get(&name) {
+                    v.copy_(src);
+                }
+            }
+        });
+        assert_eq!(vs_b.len(), vs_a.len() + 2 * cfg.hidden_channels.len());
+        let encoder = RgbEncoder::new(&vs_a.root() / "e", &cfg);
+        let images: Vec<Tensor> = (0..4)
+            .map(|_| normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, dev))))
+            .collect();
+        let rgb: Vec<Vec<Tensor>> = images.iter().map(|i| encoder.forward(i)).collect();
+        let flow: Vec<Vec<Tensor>> = (0..4)
+            .map(|_| a.encode_flow(&(Tensor::randn([1, 2, 64, 128], (Kind::Float, dev)) * 3.0)))
+            .collect();
+        let ego = Tensor::randn([1, 4, 6], (Kind::Float, dev));
+        let logit = |net: &DeFNet, ego: Option<&Tensor>| {
+            tch::no_grad(|| {
+                net.forward_with_ego(&rgb, &flow, (&images[3], None), ego, 64, 128)
+                    .logit
+            })
+        };
+        let start = (logit(&b, Some(&ego)) - logit(&a, None)).abs().max();
+        assert_eq!(start.double_value(&[]), 0.0);
+        // As if trained: the recurrent state reaches the output only once the projection
+        // and the displacement have moved from their Copy-Last start.
+        tch::no_grad(|| {
+            for (name, mut v) in vs_b.variables() {
+                if name.starts_with("rgb_forecaster.") {
+                    let _ = v.g_add_(&(Tensor::randn(v.size(), (Kind::Float, dev)) * 0.1));
+                }
+            }
+        });
+        let read = (logit(&b, Some(&ego)) - logit(&b, Some(&(&ego * 2.0))))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(read > 1e-4, "the forecast ignores the ego-motion ({read})");
     }
 
     #[test]

@@ -3,7 +3,9 @@
 //! the bags' /tf (odometry): that is not a depth label, and it makes the depth metric.
 
 use super::config::{ModelConfig, Preset};
-use super::data::{dataset_bags, load_sequence_with, relative_pose, window, DepthLabels, Sequence};
+use super::data::{
+    dataset_bags, ego_motion, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
+};
 use super::geometry::{above_horizon, motion_hint, parallax, rigid_flow, road_plane_depth};
 use super::losses::{
     far_prior, logit_prior, near_bound, pose_consistency, pyramid_photometric_loss, sky_bce,
@@ -185,6 +187,10 @@ pub struct TrainOptions {
     /// depth that `--mirror-tta` measures. Files from before it: the single pass.
     #[serde(default)]
     pub distill_mirror: bool,
+    /// Forecast stage: the forecaster also reads the odometry's ego-motion over its window
+    /// ([`ModelConfig::ego_motion`]); needs odometry poses. Files from before it: off.
+    #[serde(default)]
+    pub ego_motion: bool,
     /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
     /// topic, or DIS on their images with the node's default settings (`flow.*`).
     /// Files from before it: the topic.
@@ -370,6 +376,7 @@ impl TrainOptions {
                 0.0
             },
             distill_mirror: false,
+            ego_motion: false,
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
@@ -977,6 +984,7 @@ pub fn train(
             let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
             cfg.horizon = *k;
             cfg.sky_residual = opt.sky_residual;
+            cfg.ego_motion = opt.ego_motion;
             (vs, o, cfg)
         }
     };
@@ -1049,6 +1057,10 @@ pub fn train(
     anyhow::ensure!(
         !opt.motion_hint || opt.stage == Stage::Oracle,
         "forecasters on a motion-hint Oracle are not supported yet"
+    );
+    anyhow::ensure!(
+        !opt.ego_motion || opt.pose_source == PoseSource::Odometry,
+        "ego_motion needs odometry poses: the forecaster reads them"
     );
     anyhow::ensure!(
         opt.road_bound == 0.0 || opt.pose_source == PoseSource::Odometry,
@@ -1240,10 +1252,24 @@ pub fn train(
                         })
                     })
                     .flatten();
-                let out = net.forward(
+                let ego = if cfg.ego_motion {
+                    let rows: Vec<Tensor> = batch
+                        .iter()
+                        .zip(&idx)
+                        .map(|((s, _, _), ix)| {
+                            ego_motion(&seqs[*s], ix)
+                                .context("ego_motion: a window frame without a pose")
+                        })
+                        .collect::<Result<_>>()?;
+                    Some(Tensor::stack(&rows, 0).to_device(device))
+                } else {
+                    None
+                };
+                let out = net.forward_with_ego(
                     &rgb,
                     &flow,
                     (image_t, sky_t.as_ref()),
+                    ego.as_ref(),
                     cfg.height,
                     cfg.width,
                 );
