@@ -657,12 +657,16 @@ impl RgbForecaster {
         let mut hidden: Vec<Option<Tensor>> = (0..n).map(|_| None).collect();
         for (step, feats) in frames.iter().enumerate() {
             for l in (0..n).rev() {
-                let mut x = self.reduce[l].forward(&feats[l]).elu();
-                if let (Some(layers), Some(ego)) = (&self.ego, ego) {
-                    let s = x.size();
-                    let e = layers[l].forward(&ego.select(1, step as i64).to_kind(x.kind()));
-                    x = x + e.view([s[0], s[1], 1, 1]);
-                }
+                let x = self.reduce[l].forward(&feats[l]).elu();
+                // Not in place: the ELU's backward reads its output.
+                let x = match (&self.ego, ego) {
+                    (Some(layers), Some(ego)) => {
+                        let s = x.size();
+                        let e = layers[l].forward(&ego.select(1, step as i64).to_kind(x.kind()));
+                        x + e.view([s[0], s[1], 1, 1])
+                    }
+                    _ => x,
+                };
                 let s = x.size();
                 let h = hidden[l].take().unwrap_or_else(|| {
                     Tensor::zeros([s[0], self.hidden[l], s[2], s[3]], (x.kind(), x.device()))
