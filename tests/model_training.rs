@@ -187,6 +187,61 @@ fn a_motion_hint_oracle_trains_and_its_forecasters_are_refused() {
 }
 
 #[test]
+fn an_ego_motion_forecaster_trains_evaluates_and_the_node_refuses_it_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, bag) = drive_with_and_without_tf(dir.path(), 9);
+    let models = dir.path().join("models");
+    let (ok, err) = train_oracle(
+        &full,
+        &models,
+        &["--steps", "1", "--pose-source", "odometry"],
+    );
+    assert!(ok, "{err}");
+    let o = train_forecast(&full, &models, &["--ego-motion"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(forecaster_json(&models)["config"]["ego_motion"], true);
+    // eval feeds it the drive's odometry.
+    let json = dir.path().join("eval.json");
+    run_ok(
+        defnet()
+            .args(["eval", "--data"])
+            .arg(&full)
+            .arg("--weights")
+            .arg(&models)
+            .arg("--json")
+            .arg(&json),
+    );
+    let scenes: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let abs_rel = &scenes["scenes"]["metric/k5/defnet"];
+    assert!(
+        abs_rel.as_object().is_some_and(|m| !m.is_empty()),
+        "no k5 forecast scored: {abs_rel}"
+    );
+    // Without /tf there is no ego-motion: the learned-pose Oracle's forecasters are refused.
+    let learned = dir.path().join("learned");
+    let (ok, err) = train_oracle(&bag, &learned, &["--steps", "1"]);
+    assert!(ok, "{err}");
+    let o = train_forecast(&bag, &learned, &["--ego-motion"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("ego_motion needs odometry"),
+        "{err}"
+    );
+    // The node has no /tf input yet: it says so instead of publishing nothing.
+    let params = defnet_node::pipeline::params::NodeParams {
+        weights: models.clone(),
+        horizons: vec![5],
+        ..Default::default()
+    };
+    let err = match defnet_node::pipeline::load_backend(&params) {
+        Ok(_) => panic!("the node loaded weights it cannot feed"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("ego-motion") && err.contains("/tf"), "{err}");
+}
+
+#[test]
 fn train_without_depth_labels_then_eval() {
     let dir = tempfile::tempdir().unwrap();
     let with_depth = dir.path().join("with_depth");

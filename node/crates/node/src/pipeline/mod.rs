@@ -80,6 +80,14 @@ pub fn load_backend(p: &NodeParams) -> Result<Backend> {
     let weights = p.weight_set();
     let mut forecaster = Forecaster::load(&weights, &p.horizons, device, p.precision)
         .with_context(|| format!("loading weights from {weights}"))?;
+    // Not built yet: /tf into the pipeline. Such weights would load and publish nothing.
+    if forecaster.reads_ego_motion() {
+        bail!(
+            "{weights}: the forecasters read the ego-motion (trained with --ego-motion), which \
+             the node does not take yet (it has no /tf input), so they would publish nothing; \
+             use weights trained without --ego-motion (`defnet eval` scores them)"
+        );
+    }
     forecaster.set_mirror_tta(p.mirror_tta);
     let (w0, s0) = (forecaster.config.window, forecaster.config.stride);
     let window = if p.window == 0 { w0 } else { p.window };
