@@ -96,8 +96,9 @@ pub struct ModelConfig {
     /// the relative pose of the previous window frame to this one, as six numbers added to
     /// the step's input through a zero-initialised linear layer per level, so a forecaster
     /// grown from one without it computes what that one did. Off: the paper's model, and
-    /// files from before it.
-    #[serde(default)]
+    /// files from before it (left out of the JSON when off, so that the model ids of weights
+    /// from before it, which hash the config, stay as they were).
+    #[serde(default, skip_serializing_if = "is_false")]
     pub ego_motion: bool,
 }
 
@@ -110,6 +111,10 @@ fn default_far_depth() -> f64 {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl ModelConfig {
