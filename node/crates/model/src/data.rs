@@ -328,9 +328,16 @@ pub fn ego_motion_of(poses: &[Isometry3<f64>]) -> Tensor {
     Tensor::from_slice(&v).view([poses.len() as i64, 6])
 }
 
-/// [`ego_motion_of`] for the window frames `idx` of `seq`; `None` when one has no pose.
-pub fn ego_motion(seq: &Sequence, idx: &[usize]) -> Option<Tensor> {
-    let poses: Option<Vec<Isometry3<f64>>> = idx.iter().map(|&i| seq.frames[i].pose).collect();
+/// [`ego_motion_of`] for the window frames `idx` of `seq`, of the mirrored drive with
+/// `mirrored` ([`mirror_pose`]); `None` when one has no pose.
+pub fn ego_motion(seq: &Sequence, idx: &[usize], mirrored: bool) -> Option<Tensor> {
+    let poses: Option<Vec<Isometry3<f64>>> = idx
+        .iter()
+        .map(|&i| {
+            let p = seq.frames[i].pose?;
+            Some(if mirrored { mirror_pose(&p) } else { p })
+        })
+        .collect();
     Some(ego_motion_of(&poses?))
 }
 

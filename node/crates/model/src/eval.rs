@@ -983,43 +983,25 @@ pub fn evaluate(
                         }
                     }
                     let idx = window(&cfg, t);
-                    // The window's ego-motion, for forecasters that read it (and mirrored
-                    // with the drive for the mirrored pass).
+                    // The window's ego-motion, once for the forecasters that read it (and
+                    // mirrored with the drive for the mirrored pass).
+                    let reads_ego = nets.iter().any(|n| n.k == k && n.net.reads_ego_motion());
                     let ego_of = |mirrored: bool| -> Result<Tensor> {
-                        let poses: Option<Vec<_>> = idx
-                            .iter()
-                            .map(|&j| {
-                                seq.frames[j].pose.map(|p| {
-                                    if mirrored {
-                                        crate::data::mirror_pose(&p)
-                                    } else {
-                                        p
-                                    }
-                                })
-                            })
-                            .collect();
-                        let poses = poses.with_context(|| {
-                            format!(
+                        let ego =
+                            crate::data::ego_motion(&seq, &idx, mirrored).with_context(|| {
+                                format!(
                                 "{}: a forecaster reads the ego-motion, but frame {t}'s window \
                                  has a frame without a camera pose on /tf",
                                 bag.display()
                             )
-                        })?;
-                        Ok(crate::data::ego_motion_of(&poses).unsqueeze(0))
+                            })?;
+                        Ok(ego.unsqueeze(0))
                     };
+                    let ego = reads_ego.then(|| ego_of(false)).transpose()?;
+                    let ego_m = (reads_ego && mirror_tta)
+                        .then(|| ego_of(true))
+                        .transpose()?;
                     for (i, net) in nets.iter().filter(|n| n.k == k).enumerate() {
-                        let (ego, ego_m) = if net.net.reads_ego_motion() {
-                            (
-                                Some(ego_of(false)?),
-                                if mirror_tta {
-                                    Some(ego_of(true)?)
-                                } else {
-                                    None
-                                },
-                            )
-                        } else {
-                            (None, None)
-                        };
                         let pass = |feats: &[Vec<Tensor>],
                                     flows: &BTreeMap<usize, Vec<Vec<Tensor>>>,
                                     image: &Tensor,

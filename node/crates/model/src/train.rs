@@ -1257,7 +1257,7 @@ pub fn train(
                         .iter()
                         .zip(&idx)
                         .map(|((s, _, _), ix)| {
-                            ego_motion(&seqs[*s], ix)
+                            ego_motion(&seqs[*s], ix, false)
                                 .context("ego_motion: a window frame without a pose")
                         })
                         .collect::<Result<_>>()?;
