@@ -662,6 +662,10 @@ struct TrainArgs {
     /// odometry's relative poses, as the node gets them from /tf); needs odometry poses.
     #[arg(long)]
     ego_motion: bool,
+    /// Forecast stage: the RGB forecasting block also reads each window frame's flow
+    /// features (a zero-initialised input of its ConvGRU), not only the fusion.
+    #[arg(long)]
+    flow_to_rgb: bool,
     /// CPU threads per job (default: 2 for the Oracle, 1 for each forecast job).
     #[arg(long)]
     threads: Option<i32>,
@@ -770,6 +774,7 @@ fn train(args: TrainArgs) -> Result<()> {
             o.feature_loss = args.feature_loss;
             o.distill_mirror = args.distill_mirror;
             o.ego_motion = args.ego_motion;
+            o.flow_to_rgb = args.flow_to_rgb;
             o.init = args.init.as_ref().map(|dir| {
                 dir.join(format!(
                     "{}{}.{}",

@@ -100,6 +100,15 @@ pub struct ModelConfig {
     /// from before it, which hash the config, stay as they were).
     #[serde(default, skip_serializing_if = "is_false")]
     pub ego_motion: bool,
+    /// The RGB forecasting block also reads the flow: per recurrent step and level, that
+    /// window frame's flow features (the flow branch's encoder) are added to the ConvGRU's
+    /// input through a zero-initialised 3x3 conv, so the recurrent state that drives the
+    /// warp sees the motion per pixel rather than inferring it from the RGB features alone.
+    /// A forecaster grown from one without it computes what that one did. Off: the paper's
+    /// model (flow reaches depth only through the fusion), and files from before it (left
+    /// out of the JSON when off, as `ego_motion`).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub flow_to_rgb: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -143,6 +152,7 @@ impl ModelConfig {
             sky_residual: false,
             motion_hint: false,
             ego_motion: false,
+            flow_to_rgb: false,
         }
     }
 
@@ -174,6 +184,7 @@ impl ModelConfig {
             sky_residual: false,
             motion_hint: false,
             ego_motion: false,
+            flow_to_rgb: false,
         }
     }
 

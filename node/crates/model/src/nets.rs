@@ -567,6 +567,9 @@ pub struct RgbForecaster {
     /// Ego-motion input ([`ModelConfig::ego_motion`]): per level a zero-initialised linear
     /// layer from a window step's six ego-motion numbers to an offset of that step's input.
     ego: Option<Vec<nn::Linear>>,
+    /// Flow input ([`ModelConfig::flow_to_rgb`]): per level a zero-initialised 3x3 conv from
+    /// a window step's flow features to an offset of that step's input.
+    flow_in: Option<Vec<nn::Conv2D>>,
     hidden: Vec<i64>,
 }
 
@@ -619,6 +622,7 @@ impl RgbForecaster {
             project,
             displace,
             ego: None,
+            flow_in: None,
             hidden: hidden.to_vec(),
         }
     }
@@ -646,12 +650,37 @@ impl RgbForecaster {
         self.ego.is_some()
     }
 
+    /// Adds the flow input (`flow_channels`: the flow encoder's width per level): zero at
+    /// the start, so the forecast is unchanged until it trains.
+    pub fn with_flow_input(mut self, p: nn::Path, flow_channels: &[i64]) -> Self {
+        self.flow_in = Some(
+            self.hidden
+                .iter()
+                .zip(flow_channels)
+                .enumerate()
+                .map(|(l, (&h, &c))| zero_conv(&p / format!("flow_in{l}"), c, h, 3))
+                .collect(),
+        );
+        self
+    }
+
+    /// Whether this block reads the window's flow features.
+    pub fn reads_flow(&self) -> bool {
+        self.flow_in.is_some()
+    }
+
     /// `frames[τ][l]`: features of window frame τ (oldest first) at level l. Returns the
     /// forecast feature of every level.
     ///
     /// `ego`: B x window x 6, [`crate::data::ego_motion_of`] of the window, read where the
-    /// block has the ego-motion input (`None` leaves that input out).
-    pub fn forward(&self, frames: &[Vec<Tensor>], ego: Option<&Tensor>) -> Vec<Tensor> {
+    /// block has the ego-motion input (`None` leaves that input out). `flow[τ][l]`: the flow
+    /// features of window frame τ, read where the block has the flow input.
+    pub fn forward(
+        &self,
+        frames: &[Vec<Tensor>],
+        ego: Option<&Tensor>,
+        flow: Option<&[Vec<Tensor>]>,
+    ) -> Vec<Tensor> {
         let n = self.cells.len();
         let last = &frames[frames.len() - 1];
         let mut hidden: Vec<Option<Tensor>> = (0..n).map(|_| None).collect();
@@ -664,6 +693,17 @@ impl RgbForecaster {
                         let s = x.size();
                         let e = layers[l].forward(&ego.select(1, step as i64).to_kind(x.kind()));
                         x + e.view([s[0], s[1], 1, 1])
+                    }
+                    _ => x,
+                };
+                let x = match (&self.flow_in, flow.and_then(|f| f.get(step))) {
+                    (Some(convs), Some(f)) => {
+                        let (s, o) = (x.size(), convs[l].forward(&f[l]));
+                        if o.size()[2..] == s[2..] {
+                            x + o
+                        } else {
+                            x + upsample_to(&o, s[2], s[3])
+                        }
                     }
                     _ => x,
                 };
@@ -897,8 +937,13 @@ impl DeFNet {
                     &cfg.hidden_channels,
                     cfg.warp_refine,
                 );
-                if cfg.ego_motion {
+                let f = if cfg.ego_motion {
                     f.with_ego_motion(p / "rgb_forecaster")
+                } else {
+                    f
+                };
+                if cfg.flow_to_rgb {
+                    f.with_flow_input(p / "rgb_forecaster", &cfg.flow_channels)
                 } else {
                     f
                 }
@@ -967,7 +1012,10 @@ impl DeFNet {
         height: i64,
         width: i64,
     ) -> DeFNetOutput {
-        let feats = self.rgb_forecaster.forward(rgb, ego);
+        // The no-flow ablation keeps the flow out of the RGB branch too.
+        let feats = self
+            .rgb_forecaster
+            .forward(rgb, ego, self.use_flow.then_some(flow));
         let (logit, sky) = self
             .depth_decoder
             .forward_parts(&feats, image_t, None, Some(sky_t));
@@ -1081,6 +1129,77 @@ mod tests {
             .max()
             .double_value(&[]);
         assert!(read > 1e-4, "the forecast ignores the ego-motion ({read})");
+    }
+
+    #[test]
+    fn a_flow_to_rgb_forecaster_starts_as_the_one_without_and_then_reads_the_flow() {
+        tch::manual_seed(5);
+        let cfg = ModelConfig::tiny(10);
+        let with = ModelConfig {
+            flow_to_rgb: true,
+            ..cfg.clone()
+        };
+        let dev = tch::Device::Cpu;
+        let (vs_a, vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
+        let a = DeFNet::new(&vs_a.root(), &cfg, true);
+        let b = DeFNet::new(&vs_b.root(), &with, true);
+        assert!(!a.rgb_forecaster.reads_flow() && b.rgb_forecaster.reads_flow());
+        let named_a = vs_a.variables();
+        tch::no_grad(|| {
+            for (name, mut v) in vs_b.variables() {
+                if let Some(src) = named_a.get(&name) {
+                    v.copy_(src);
+                }
+            }
+        });
+        // A weight and a bias per level.
+        assert_eq!(vs_b.len(), vs_a.len() + 2 * cfg.hidden_channels.len());
+        let encoder = RgbEncoder::new(&vs_a.root() / "e", &cfg);
+        let images: Vec<Tensor> = (0..4)
+            .map(|_| normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, dev))))
+            .collect();
+        let rgb: Vec<Vec<Tensor>> = images.iter().map(|i| encoder.forward(i)).collect();
+        let fields: Vec<Tensor> = (0..4)
+            .map(|_| Tensor::randn([1, 2, 64, 128], (Kind::Float, dev)) * 3.0)
+            .collect();
+        let logit = |net: &DeFNet, scale: f64| {
+            tch::no_grad(|| {
+                let flow: Vec<Vec<Tensor>> = fields
+                    .iter()
+                    .map(|f| net.encode_flow(&(f * scale)))
+                    .collect();
+                net.forward(&rgb, &flow, (&images[3], None), 64, 128).logit
+            })
+        };
+        let start = (logit(&b, 1.0) - logit(&a, 1.0)).abs().max();
+        assert_eq!(start.double_value(&[]), 0.0);
+        // As if trained: move the RGB forecasting block only. The fusion stays at zero, so
+        // the flow can reach the output only through the new input.
+        for vs in [&vs_a, &vs_b] {
+            tch::manual_seed(6);
+            tch::no_grad(|| {
+                let mut vars: Vec<_> = vs.variables().into_iter().collect();
+                vars.sort_by(|x, y| x.0.cmp(&y.0));
+                for (name, mut v) in vars {
+                    if name.starts_with("rgb_forecaster.") {
+                        let _ = v.g_add_(&(Tensor::randn(v.size(), (Kind::Float, dev)) * 0.1));
+                    }
+                }
+            });
+        }
+        let diff = |net: &DeFNet| {
+            (logit(net, 1.0) - logit(net, 2.0))
+                .abs()
+                .max()
+                .double_value(&[])
+        };
+        assert_eq!(
+            diff(&a),
+            0.0,
+            "without the input the flow reaches depth only by the fusion"
+        );
+        let read = diff(&b);
+        assert!(read > 1e-4, "the forecast ignores the flow ({read})");
     }
 
     #[test]

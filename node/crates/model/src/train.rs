@@ -191,6 +191,10 @@ pub struct TrainOptions {
     /// ([`ModelConfig::ego_motion`]); needs odometry poses. Files from before it: off.
     #[serde(default)]
     pub ego_motion: bool,
+    /// Forecast stage: the RGB forecasting block also reads the window's flow features
+    /// ([`ModelConfig::flow_to_rgb`]). Files from before it: off.
+    #[serde(default)]
+    pub flow_to_rgb: bool,
     /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
     /// topic, or DIS on their images with the node's default settings (`flow.*`).
     /// Files from before it: the topic.
@@ -377,6 +381,7 @@ impl TrainOptions {
             },
             distill_mirror: false,
             ego_motion: false,
+            flow_to_rgb: false,
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
@@ -895,10 +900,30 @@ fn copy_named(dst: &nn::VarStore, src: impl IntoIterator<Item = (String, Tensor)
 }
 
 /// Copies the tensors of the weight file `init` onto the variables of `vs` that match them
-/// ([`copy_named`]); an error names `what` when none does.
-fn load_initial(vs: &nn::VarStore, init: &Path, what: &str) -> Result<()> {
+/// ([`copy_named`]); an error names `what` when none does. Tensors of the file that the
+/// network lacks (a layer of an option this run was not given) are dropped with a warning,
+/// or, with `strict` (a run that promises to keep every initial weight), refused.
+fn load_initial(vs: &nn::VarStore, init: &Path, what: &str, strict: bool) -> Result<()> {
     let tensors = Tensor::read_safetensors(init)
         .with_context(|| format!("reading the initial weights {}", init.display()))?;
+    let names = vs.variables();
+    let mut dropped: Vec<&str> = tensors
+        .iter()
+        .map(|(n, _)| n.as_str())
+        .filter(|n| !names.contains_key(*n))
+        .collect();
+    dropped.sort_unstable();
+    if !dropped.is_empty() {
+        let shown = dropped[..dropped.len().min(4)].join(", ");
+        anyhow::ensure!(
+            !strict,
+            "{}: {} tensors have no variable in {what} ({shown}...); give this run the options \
+             that built them (e.g. --flow-to-rgb, --ego-motion)",
+            init.display(),
+            dropped.len()
+        );
+        tracing::warn!(dropped = dropped.len(), first = %shown, init = %init.display(), "initial weights the network lacks");
+    }
     let copied = copy_named(vs, tensors);
     anyhow::ensure!(copied > 0, "{}: no variable matches {what}", init.display());
     tracing::info!(copied, of = vs.len(), init = %init.display(), "initial weights");
@@ -985,6 +1010,7 @@ pub fn train(
             cfg.horizon = *k;
             cfg.sky_residual = opt.sky_residual;
             cfg.ego_motion = opt.ego_motion;
+            cfg.flow_to_rgb = opt.flow_to_rgb;
             (vs, o, cfg)
         }
     };
@@ -1041,7 +1067,7 @@ pub fn train(
         "sky_head_only needs a sky_head weight: nothing else would train"
     );
     if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
-        load_initial(&oracle_vs, init, "this preset's Oracle")?;
+        load_initial(&oracle_vs, init, "this preset's Oracle", opt.sky_head_only)?;
     }
     anyhow::ensure!(
         opt.flow_robust_px > 0.0,
@@ -1061,6 +1087,10 @@ pub fn train(
     anyhow::ensure!(
         !opt.ego_motion || opt.pose_source == PoseSource::Odometry,
         "ego_motion needs odometry poses: the forecaster reads them"
+    );
+    anyhow::ensure!(
+        !opt.flow_to_rgb || opt.use_flow,
+        "flow_to_rgb reads the flow: it cannot be combined with the no-flow ablation"
     );
     anyhow::ensure!(
         opt.road_bound == 0.0 || opt.pose_source == PoseSource::Odometry,
@@ -1123,7 +1153,7 @@ pub fn train(
             let copied = copy_matching(&vs, &oracle_vs);
             tracing::info!(copied, "warm-started DeFNet from the Oracle");
             if let Some(init) = &opt.init {
-                load_initial(&vs, init, "this forecaster")?;
+                load_initial(&vs, init, "this forecaster", opt.sky_head_only)?;
             }
             Some(d)
         }
@@ -1551,6 +1581,28 @@ mod tests {
     use super::*;
     use crate::data::Frame;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    #[test]
+    fn initial_weights_of_a_layer_the_network_lacks_are_refused_where_every_weight_must_stay() {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let file = dir.path().join("defnet_k5.safetensors");
+        let grown = ModelConfig {
+            flow_to_rgb: true,
+            ..ModelConfig::tiny(5)
+        };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _net = DeFNet::new(&vs.root(), &grown, true);
+        vs.save(&file).expect("saving the grown forecaster");
+        let plain = nn::VarStore::new(tch::Device::Cpu);
+        let _net = DeFNet::new(&plain.root(), &ModelConfig::tiny(5), true);
+        let err = load_initial(&plain, &file, "this forecaster", true)
+            .expect_err("a sky-head-only run would drop the flow input silently");
+        assert!(err.to_string().contains("--flow-to-rgb"), "{err}");
+        load_initial(&plain, &file, "this forecaster", false).expect("dropped with a warning");
+        let back = nn::VarStore::new(tch::Device::Cpu);
+        let _net = DeFNet::new(&back.root(), &grown, true);
+        load_initial(&back, &file, "this forecaster", true).expect("every tensor has its variable");
+    }
 
     /// A drive of `n` frames with poses that turn and move a little differently each frame.
     fn drive(n: usize) -> Sequence {
