@@ -1073,21 +1073,16 @@ mod tests {
         assert_eq!(kept.double_value(&[0]), 1.5);
     }
 
-    #[test]
-    fn an_ego_motion_forecaster_starts_as_the_one_without_and_then_reads_it() {
-        tch::manual_seed(4);
-        let cfg = ModelConfig::tiny(5);
-        let with = ModelConfig {
-            ego_motion: true,
-            ..cfg.clone()
-        };
+    /// A forecaster of `cfg` and one of `grown` (`cfg` with an input added) holding the
+    /// first's variables, and the added layers besides (a weight and a bias per level).
+    fn grown_pair(
+        cfg: &ModelConfig,
+        grown: &ModelConfig,
+    ) -> ((nn::VarStore, DeFNet), (nn::VarStore, DeFNet)) {
         let dev = tch::Device::Cpu;
-        let (vs_a, vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
-        let a = DeFNet::new(&vs_a.root(), &cfg, true);
-        let b = DeFNet::new(&vs_b.root(), &with, true);
-        assert!(!a.reads_ego_motion() && b.reads_ego_motion());
-        // b holds a's variables and the ego layers (weight and bias per level).
-        let mut vs_b = vs_b;
+        let (vs_a, mut vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
+        let a = DeFNet::new(&vs_a.root(), cfg, true);
+        let b = DeFNet::new(&vs_b.root(), grown, true);
         vs_b.copy(&vs_a).expect_err("b has variables that a lacks");
         let named_a = vs_a.variables();
         tch::no_grad(|| {
@@ -1098,11 +1093,39 @@ mod tests {
             }
         });
         assert_eq!(vs_b.len(), vs_a.len() + 2 * cfg.hidden_channels.len());
-        let encoder = RgbEncoder::new(&vs_a.root() / "e", &cfg);
+        ((vs_a, a), (vs_b, b))
+    }
+
+    /// Four random normalised images and their features from a fresh RGB encoder in `vs`.
+    fn window_of_random_images(
+        vs: &nn::VarStore,
+        cfg: &ModelConfig,
+    ) -> (Vec<Tensor>, Vec<Vec<Tensor>>) {
+        let encoder = RgbEncoder::new(&vs.root() / "e", cfg);
         let images: Vec<Tensor> = (0..4)
-            .map(|_| normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, dev))))
+            .map(|_| {
+                normalise(&Tensor::rand(
+                    [1, 3, 64, 128],
+                    (Kind::Float, tch::Device::Cpu),
+                ))
+            })
             .collect();
-        let rgb: Vec<Vec<Tensor>> = images.iter().map(|i| encoder.forward(i)).collect();
+        let rgb = images.iter().map(|i| encoder.forward(i)).collect();
+        (images, rgb)
+    }
+
+    #[test]
+    fn an_ego_motion_forecaster_starts_as_the_one_without_and_then_reads_it() {
+        tch::manual_seed(4);
+        let cfg = ModelConfig::tiny(5);
+        let with = ModelConfig {
+            ego_motion: true,
+            ..cfg.clone()
+        };
+        let dev = tch::Device::Cpu;
+        let ((vs_a, a), (vs_b, b)) = grown_pair(&cfg, &with);
+        assert!(!a.reads_ego_motion() && b.reads_ego_motion());
+        let (images, rgb) = window_of_random_images(&vs_a, &cfg);
         let flow: Vec<Vec<Tensor>> = (0..4)
             .map(|_| a.encode_flow(&(Tensor::randn([1, 2, 64, 128], (Kind::Float, dev)) * 3.0)))
             .collect();
@@ -1140,25 +1163,9 @@ mod tests {
             ..cfg.clone()
         };
         let dev = tch::Device::Cpu;
-        let (vs_a, vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
-        let a = DeFNet::new(&vs_a.root(), &cfg, true);
-        let b = DeFNet::new(&vs_b.root(), &with, true);
+        let ((vs_a, a), (vs_b, b)) = grown_pair(&cfg, &with);
         assert!(!a.rgb_forecaster.reads_flow() && b.rgb_forecaster.reads_flow());
-        let named_a = vs_a.variables();
-        tch::no_grad(|| {
-            for (name, mut v) in vs_b.variables() {
-                if let Some(src) = named_a.get(&name) {
-                    v.copy_(src);
-                }
-            }
-        });
-        // A weight and a bias per level.
-        assert_eq!(vs_b.len(), vs_a.len() + 2 * cfg.hidden_channels.len());
-        let encoder = RgbEncoder::new(&vs_a.root() / "e", &cfg);
-        let images: Vec<Tensor> = (0..4)
-            .map(|_| normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, dev))))
-            .collect();
-        let rgb: Vec<Vec<Tensor>> = images.iter().map(|i| encoder.forward(i)).collect();
+        let (images, rgb) = window_of_random_images(&vs_a, &cfg);
         let fields: Vec<Tensor> = (0..4)
             .map(|_| Tensor::randn([1, 2, 64, 128], (Kind::Float, dev)) * 3.0)
             .collect();
