@@ -1604,6 +1604,25 @@ mod tests {
         load_initial(&back, &file, "this forecaster", true).expect("every tensor has its variable");
     }
 
+    /// A tensor of `shape` uniform in [0, 1) from `rng`.
+    fn uniform(rng: &mut ChaCha8Rng, shape: &[i64]) -> Tensor {
+        let n: i64 = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();
+        Tensor::from_slice(&v).view(shape)
+    }
+
+    /// A tensor of `shape` of standard normal numbers from `rng` (Box-Muller).
+    fn normal(rng: &mut ChaCha8Rng, shape: &[i64]) -> Tensor {
+        let n: i64 = shape.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                let (u, v) = (1.0 - rng.random::<f64>(), rng.random::<f64>());
+                ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+            })
+            .collect();
+        Tensor::from_slice(&v).view(shape)
+    }
+
     /// A drive of `n` frames with poses that turn and move a little differently each frame.
     fn drive(n: usize) -> Sequence {
         let frames = (0..n)
@@ -1686,12 +1705,14 @@ mod tests {
     /// objective, not a different one.
     #[test]
     fn a_mirrored_sample_has_the_loss_of_the_sample() {
-        tch::manual_seed(11);
+        // The data come from a generator of the test's own: torch's is global, and the tests
+        // that run beside this one (building networks) draw from it too.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (h, w) = (16, 24);
         let mut seq = drive(12);
         for f in &mut seq.frames {
-            f.image = Tensor::rand([3, h, w], (Kind::Float, tch::Device::Cpu));
-            f.flow = Tensor::randn([2, h, w], (Kind::Float, tch::Device::Cpu));
+            f.image = uniform(&mut rng, &[3, h, w]);
+            f.flow = normal(&mut rng, &[2, h, w]);
         }
         seq.k = Tensor::from_slice(&[20f32, 0.0, 9.4, 0.0, 20.0, 7.3, 0.0, 0.0, 1.0]).view([3, 3]);
         let mirrored = [seq.mirrored()];
@@ -1708,7 +1729,7 @@ mod tests {
         // every source camera (a point behind one projects through a clamped depth, which no
         // mirror undoes), and the unmirrored depth is wrong for the mirrored drive.
         let across = Tensor::linspace(-4.0, -6.5, w, (Kind::Float, tch::Device::Cpu));
-        let logit = Tensor::rand([2, 1, h, w], (Kind::Float, tch::Device::Cpu)) * 0.3 + across;
+        let logit = uniform(&mut rng, &[2, 1, h, w]) * 0.3 + across;
         let score = |seqs: &[Sequence], logit: &Tensor| {
             let (loss, terms) = view_synthesis_loss(
                 seqs,
