@@ -365,15 +365,10 @@ fn cyclone_peer_exchanges_data_with_the_node_and_iceoryx2_consumers_survive_sigk
     ] {
         assert_eq!(stamps(topic), depth_stamps, "{topic}");
         let clouds = r[topic].as_array().unwrap();
-        let checked: Vec<&serde_json::Value> = clouds
-            .iter()
-            .filter(|c| c["on_depth_image"].is_u64())
-            .collect();
-        assert!(
-            checked.len() * 10 >= clouds.len() * 9,
-            "{topic}: {clouds:?}"
-        );
-        for c in checked {
+        // The peer checks each cloud once the drive is over, against every depth image
+        // and camera_info it received (all of them, asserted above).
+        for c in clouds {
+            assert!(c["on_depth_image"].is_u64(), "{topic}: {c}");
             assert!(c["points"].as_u64() > Some(100), "{c}");
             assert_eq!(c["on_depth_image"], c["points"], "{c}");
             assert_eq!(c["valid_pixels"], c["points"], "{c}");

@@ -221,6 +221,7 @@ def serve(args):
         readers["/defnet/points/k5"] = DataReader(dp, t_points, qos=qos(False, 50))
         readers["/defnet/points/k5@reliable"] = DataReader(dp, t_points, qos=qos(True, 50))
     received = {k: [] for k in readers}
+    clouds = {k: [] for k in readers if k.startswith("/defnet/points")}
     # Depth images and intrinsics by stamp, for checking the point clouds against them.
     depth_by_stamp, k_by_stamp = {}, {}
 
@@ -261,7 +262,9 @@ def serve(args):
                                            "values": {kv.key: kv.value for kv in st.values}})
                     continue
                 if name.startswith("/defnet/points"):
-                    received[name].append(check_cloud(s))
+                    # Checked after the drive: separate topics keep no order, so under load
+                    # a cloud can be taken before the depth image or camera_info of its stamp.
+                    clouds[name].append(s)
                     continue
                 if name.split("@")[0].endswith("/camera_info"):
                     if name == "/defnet/depth/k5/camera_info":
@@ -381,6 +384,8 @@ def serve(args):
         poll()
         time.sleep(0.02)
     poll()
+    for name, samples in clouds.items():
+        received[name] = [check_cloud(s) for s in samples]
     print(json.dumps({"matched": matched, "sent": sent, "image_stamps": stamps,
                       "received": received}))
 
