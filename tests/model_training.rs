@@ -200,6 +200,12 @@ fn an_ego_motion_forecaster_trains_evaluates_and_the_node_refuses_it_clearly() {
     let o = train_forecast(&full, &models, &["--ego-motion"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(forecaster_json(&models)["config"]["ego_motion"], true);
+    // A run from it that leaves the option out keeps the input (its layers are not dropped).
+    let o = train_forecast(&full, &models, &["--init", models.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json = forecaster_json(&models);
+    assert_eq!(json["config"]["ego_motion"], true, "{json}");
+    assert_eq!(json["options"]["ego_motion"], true, "{json}");
     // eval feeds it the drive's odometry.
     let json = dir.path().join("eval.json");
     run_ok(

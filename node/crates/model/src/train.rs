@@ -930,6 +930,66 @@ fn load_initial(vs: &nn::VarStore, init: &Path, what: &str, strict: bool) -> Res
     Ok(())
 }
 
+/// The inputs a forecaster reads beside its window ([`ModelConfig::ego_motion`],
+/// [`ModelConfig::flow_to_rgb`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ForecasterInputs {
+    pub ego_motion: bool,
+    pub flow_to_rgb: bool,
+}
+
+/// The inputs a forecast run builds: those `opt` asks for and those of the weights it starts
+/// from, so that a run given fewer options than the ones that built its weights keeps their
+/// layers instead of dropping them. A `--resume` continues its checkpoint (`checkpoint`,
+/// when it exists) and cannot grow an input (`--init` from it does); otherwise `opt.init`'s
+/// inputs are kept and the options' are added (zero-initialised, so the run starts as the
+/// init). An init without its JSON keeps only the options' (its extra tensors are then
+/// reported by [`load_initial`]).
+pub fn forecaster_inputs(opt: &TrainOptions, checkpoint: &Path) -> Result<ForecasterInputs> {
+    let asked = ForecasterInputs {
+        ego_motion: opt.ego_motion,
+        flow_to_rgb: opt.flow_to_rgb,
+    };
+    let of = |c: &Checkpoint| ForecasterInputs {
+        ego_motion: c.config.ego_motion,
+        flow_to_rgb: c.config.flow_to_rgb,
+    };
+    if opt.resume && checkpoint.exists() {
+        let had = of(&load_checkpoint(checkpoint)?);
+        for (name, asked, had) in [
+            ("ego_motion", asked.ego_motion, had.ego_motion),
+            ("flow_to_rgb", asked.flow_to_rgb, had.flow_to_rgb),
+        ] {
+            anyhow::ensure!(
+                had || !asked,
+                "{}: resuming a forecaster trained without {name}; a resume cannot add an \
+                 input (start a new run from it with --init instead)",
+                checkpoint.display()
+            );
+        }
+        return Ok(had);
+    }
+    let Some(init) = &opt.init else {
+        return Ok(asked);
+    };
+    let file = WeightFile::from(init);
+    let had = match file.checkpoint() {
+        Ok(c) => of(&c),
+        Err(e) => {
+            tracing::warn!(init = %init.display(), error = %e, "no config beside the initial weights: the forecaster's inputs are only those of the options");
+            return Ok(asked);
+        }
+    };
+    let inputs = ForecasterInputs {
+        ego_motion: asked.ego_motion || had.ego_motion,
+        flow_to_rgb: asked.flow_to_rgb || had.flow_to_rgb,
+    };
+    if inputs != asked {
+        tracing::info!(?inputs, init = %init.display(), "forecaster inputs taken from the initial weights");
+    }
+    Ok(inputs)
+}
+
 /// Loads an Oracle (weights + config) onto `device`, frozen: a path `NAME.safetensors` (config
 /// in `NAME.json`) or a [`WeightFile`].
 pub fn load_oracle_on(
@@ -994,6 +1054,7 @@ pub fn train(
     tracing::info!(?device, preset = ?opt.preset, "training");
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed);
     std::fs::create_dir_all(out)?;
+    let weights_path = out.join(format!("{name}.{}", crate::weights::WEIGHTS_EXT));
     let (oracle_vs, oracle, cfg) = match &opt.stage {
         Stage::Oracle => {
             let vs = nn::VarStore::new(device);
@@ -1009,8 +1070,8 @@ pub fn train(
             let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
             cfg.horizon = *k;
             cfg.sky_residual = opt.sky_residual;
-            cfg.ego_motion = opt.ego_motion;
-            cfg.flow_to_rgb = opt.flow_to_rgb;
+            let inputs = forecaster_inputs(opt, &weights_path)?;
+            (cfg.ego_motion, cfg.flow_to_rgb) = (inputs.ego_motion, inputs.flow_to_rgb);
             (vs, o, cfg)
         }
     };
@@ -1022,6 +1083,8 @@ pub fn train(
     opt.decoder_image_skip = cfg.decoder_image_skip;
     opt.decoder_blocks = cfg.decoder_blocks;
     opt.motion_hint = cfg.motion_hint;
+    opt.ego_motion = cfg.ego_motion;
+    opt.flow_to_rgb = cfg.flow_to_rgb;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
@@ -1164,7 +1227,6 @@ pub fn train(
     } else {
         &mut oracle_vs
     };
-    let weights_path = out.join(format!("{name}.{}", crate::weights::WEIGHTS_EXT));
     let mut first_step = 1;
     if opt.resume && weights_path.exists() {
         let c = load_checkpoint(&weights_path)?;
@@ -1602,6 +1664,84 @@ mod tests {
         let back = nn::VarStore::new(tch::Device::Cpu);
         let _net = DeFNet::new(&back.root(), &grown, true);
         load_initial(&back, &file, "this forecaster", true).expect("every tensor has its variable");
+    }
+
+    #[test]
+    fn a_forecast_run_keeps_the_inputs_of_the_weights_it_starts_from() {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let stage = Stage::Forecast {
+            k: 5,
+            oracle: dir.path().join("oracle.safetensors"),
+        };
+        // A forecaster with the given inputs: `dir/NAME.json`, and an empty weight file.
+        let saved = |name: &str, ego_motion: bool, flow_to_rgb: bool| {
+            let c = Checkpoint {
+                config: ModelConfig {
+                    ego_motion,
+                    flow_to_rgb,
+                    ..ModelConfig::tiny(5)
+                },
+                options: TrainOptions::new(stage.clone()),
+                step: 3,
+                seconds: 1.0,
+                samples_per_second: 1.0,
+                last_loss: 0.5,
+            };
+            let json = serde_json::to_string(&c).expect("a checkpoint serialises");
+            std::fs::write(dir.path().join(format!("{name}.json")), json).expect("writing");
+            // Only its presence is read here (a resume needs a checkpoint to continue).
+            let weights = dir.path().join(format!("{name}.safetensors"));
+            std::fs::write(&weights, b"").expect("writing");
+            weights
+        };
+        let inputs = |ego_motion, flow_to_rgb| ForecasterInputs {
+            ego_motion,
+            flow_to_rgb,
+        };
+        let flow = saved("flow", false, true);
+        let ego = saved("ego", true, false);
+        let absent = dir.path().join("none.safetensors");
+        let run = |init: Option<&PathBuf>, resume: bool, ego_motion: bool, flow_to_rgb: bool| {
+            let mut o = TrainOptions::new(stage.clone());
+            (o.init, o.resume, o.ego_motion, o.flow_to_rgb) =
+                (init.cloned(), resume, ego_motion, flow_to_rgb);
+            o
+        };
+        let got = |o: &TrainOptions, ckpt: &Path| forecaster_inputs(o, ckpt).expect("inputs");
+        // From an init: its inputs stay though the options leave them out; the options add.
+        assert_eq!(
+            got(&run(Some(&flow), false, false, false), &absent),
+            inputs(false, true)
+        );
+        assert_eq!(
+            got(&run(Some(&flow), false, true, false), &absent),
+            inputs(true, true)
+        );
+        assert_eq!(
+            got(&run(None, false, true, false), &absent),
+            inputs(true, false)
+        );
+        // An init without its JSON: only the options' (its extra tensors are reported).
+        assert_eq!(
+            got(&run(Some(&absent), false, false, true), &absent),
+            inputs(false, true)
+        );
+        // A resume continues its checkpoint: its inputs, over the init's, and none added.
+        assert_eq!(
+            got(&run(Some(&flow), true, false, false), &ego),
+            inputs(true, false)
+        );
+        let err = forecaster_inputs(&run(None, true, false, true), &ego)
+            .expect_err("a resume cannot grow the flow input");
+        assert!(
+            err.to_string().contains("flow_to_rgb") && err.to_string().contains("--init"),
+            "{err}"
+        );
+        // A resume whose checkpoint is not there yet starts from the init.
+        assert_eq!(
+            got(&run(Some(&flow), true, false, false), &absent),
+            inputs(false, true)
+        );
     }
 
     /// A tensor of `shape` uniform in [0, 1) from `rng`.
