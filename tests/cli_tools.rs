@@ -347,3 +347,65 @@ fn eval_refuses_a_corridor_that_makes_no_sense() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("heights ordered"), "{err}");
 }
+
+#[test]
+fn bench_model_times_weight_sets_with_and_without_mirror_averaging() {
+    let mirror = common::repo().join("models/mirror");
+    let out = run_ok(defnet().args([
+        "bench",
+        "model",
+        "--weights",
+        &format!("builtin,{}", mirror.display()),
+        "--mirror-tta",
+        "--horizons",
+        "5",
+        "--iters",
+        "2",
+        "--threads",
+        "1",
+    ]));
+    let table = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<Vec<&str>> = table
+        .lines()
+        .skip(2)
+        .map(|l| l.split('|').map(str::trim).collect())
+        .collect();
+    // Each set at its own size, without and with mirror averaging, on the CPU at least.
+    let cpu: Vec<(&str, &str, &str)> = rows
+        .iter()
+        .filter(|r| r[2] == "Cpu")
+        .map(|r| (r[1], r[5], r[7]))
+        .collect();
+    let mirror = mirror.display().to_string();
+    assert_eq!(
+        cpu,
+        [
+            ("builtin", "64x128", "off"),
+            ("builtin", "64x128", "on"),
+            (mirror.as_str(), "64x128", "off"),
+            (mirror.as_str(), "64x128", "on"),
+        ],
+        "{table}"
+    );
+    for r in &rows {
+        let ms: f64 = r[8].parse().unwrap_or(f64::NAN);
+        assert!(ms > 0.0 && ms.is_finite(), "{table}");
+    }
+    // A folder without weights is a clear error naming it.
+    let o = defnet()
+        .args([
+            "bench",
+            "model",
+            "--weights",
+            "/nonexistent/set",
+            "--iters",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("/nonexistent/set"),
+        "{err}"
+    );
+}

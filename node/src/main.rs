@@ -167,6 +167,14 @@ enum BenchCommand {
         threads: Option<i32>,
         #[arg(long, value_enum, default_value = "f32")]
         precision: defnet_model::forecaster::Precision,
+        /// Weight sets to measure instead of random weights of the presets, each at its own
+        /// input size: folders, or `builtin` for the compiled-in default.
+        #[arg(long, value_delimiter = ',')]
+        weights: Vec<String>,
+        /// With --weights: each set also with test-time mirror averaging (the node's
+        /// `mirror_tta`).
+        #[arg(long, requires = "weights")]
+        mirror_tta: bool,
     },
 }
 
@@ -1150,16 +1158,35 @@ fn main() -> Result<()> {
                     iters,
                     threads,
                     precision,
+                    weights,
+                    mirror_tta,
                 },
         } => {
-            let rows = defnet_node::bench::model::bench_models(
-                &presets,
-                &parse_sizes(&sizes, "HxW")?,
-                &horizons,
-                iters,
-                threads,
-                precision,
-            )?;
+            let rows = if weights.is_empty() {
+                defnet_node::bench::model::bench_models(
+                    &presets,
+                    &parse_sizes(&sizes, "HxW")?,
+                    &horizons,
+                    iters,
+                    threads,
+                    precision,
+                )?
+            } else {
+                let sets: Vec<(String, defnet_model::weights::WeightSet)> = weights
+                    .iter()
+                    .map(|w| {
+                        let set = if w == "builtin" {
+                            defnet_model::weights::WeightSet::Builtin
+                        } else {
+                            defnet_model::weights::WeightSet::Folder(w.into())
+                        };
+                        (w.clone(), set)
+                    })
+                    .collect();
+                defnet_node::bench::model::bench_weight_sets(
+                    &sets, &horizons, iters, threads, precision, mirror_tta,
+                )?
+            };
             print!("{}", defnet_node::bench::model::markdown(&rows));
         }
     }
