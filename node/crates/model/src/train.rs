@@ -1708,39 +1708,44 @@ mod tests {
             o
         };
         let got = |o: &TrainOptions, ckpt: &Path| forecaster_inputs(o, ckpt).expect("inputs");
-        // From an init: its inputs stay though the options leave them out; the options add.
-        assert_eq!(
-            got(&run(Some(&flow), false, false, false), &absent),
-            inputs(false, true)
-        );
-        assert_eq!(
-            got(&run(Some(&flow), false, true, false), &absent),
-            inputs(true, true)
-        );
-        assert_eq!(
-            got(&run(None, false, true, false), &absent),
-            inputs(true, false)
-        );
-        // An init without its JSON: only the options' (its extra tensors are reported).
-        assert_eq!(
-            got(&run(Some(&absent), false, false, true), &absent),
-            inputs(false, true)
-        );
-        // A resume continues its checkpoint: its inputs, over the init's, and none added.
-        assert_eq!(
-            got(&run(Some(&flow), true, false, false), &ego),
-            inputs(true, false)
-        );
+        // (init, resume, --ego-motion, --flow-to-rgb, checkpoint) -> inputs built.
+        let cases = [
+            // From an init: its inputs stay though the options leave them out; the options add.
+            (
+                (Some(&flow), false, false, false, &absent),
+                inputs(false, true),
+            ),
+            (
+                (Some(&flow), false, true, false, &absent),
+                inputs(true, true),
+            ),
+            ((None, false, true, false, &absent), inputs(true, false)),
+            // An init without its JSON: only the options' (its extra tensors are reported).
+            (
+                (Some(&absent), false, false, true, &absent),
+                inputs(false, true),
+            ),
+            // A resume continues its checkpoint: its inputs, over the init's.
+            ((Some(&flow), true, false, false, &ego), inputs(true, false)),
+            // A resume whose checkpoint is not there yet starts from the init.
+            (
+                (Some(&flow), true, false, false, &absent),
+                inputs(false, true),
+            ),
+        ];
+        for ((init, resume, e, f, ckpt), want) in cases {
+            assert_eq!(
+                got(&run(init, resume, e, f), ckpt),
+                want,
+                "{init:?} {resume} {e} {f}"
+            );
+        }
+        // ... and cannot add one.
         let err = forecaster_inputs(&run(None, true, false, true), &ego)
             .expect_err("a resume cannot grow the flow input");
         assert!(
             err.to_string().contains("flow_to_rgb") && err.to_string().contains("--init"),
             "{err}"
-        );
-        // A resume whose checkpoint is not there yet starts from the init.
-        assert_eq!(
-            got(&run(Some(&flow), true, false, false), &absent),
-            inputs(false, true)
         );
     }
 

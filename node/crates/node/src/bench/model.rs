@@ -141,8 +141,8 @@ fn precision_on(device: Device, precision: Precision) -> Precision {
     }
 }
 
-/// [`time_forecaster`] of each weight set (named by its label) at its own size, with and,
-/// if `mirror_tta`, also without test-time mirror averaging, side by side in one run, on the
+/// [`time_forecaster`] of each weight set (named by its label) at its own size, without and,
+/// if `mirror_tta`, also with test-time mirror averaging, side by side in one run, on the
 /// CPU and, when present, on CUDA.
 pub fn bench_weight_sets(
     sets: &[(String, WeightSet)],
