@@ -1175,11 +1175,7 @@ fn main() -> Result<()> {
                 let sets: Vec<(String, defnet_model::weights::WeightSet)> = weights
                     .iter()
                     .map(|w| {
-                        let set = if w == "builtin" {
-                            defnet_model::weights::WeightSet::Builtin
-                        } else {
-                            defnet_model::weights::WeightSet::Folder(w.into())
-                        };
+                        let set = defnet_node::pipeline::params::weight_set_named(w.as_ref());
                         (w.clone(), set)
                     })
                     .collect();

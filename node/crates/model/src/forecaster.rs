@@ -182,16 +182,6 @@ impl Forecaster {
         self.mirror_tta
     }
 
-    /// The Oracle's configuration: the input size (pixels) and the window every head reads.
-    pub fn config(&self) -> &ModelConfig {
-        &self.config
-    }
-
-    /// The precision the networks run in.
-    pub fn precision(&self) -> Precision {
-        self.precision
-    }
-
     /// Horizons served, frames.
     pub fn horizons(&self) -> Vec<usize> {
         self.heads.iter().map(|h| h.k).collect()

@@ -39,7 +39,7 @@ fn sync(device: Device) {
     }
 }
 
-/// Measures `iters` new frames after `warmup` at the given size, random weights of `preset`.
+/// Measures `iters` new frames at the given size, random weights of `preset`.
 pub fn bench_model(
     preset: Preset,
     height: i64,
@@ -57,19 +57,15 @@ pub fn bench_model(
     };
     let mut f = Forecaster::untrained(&config, horizons, device, precision)?;
     let label = format!("{preset:?}").to_lowercase();
-    Ok(time_forecaster(&mut f, label, device, iters))
+    Ok(time_forecaster(&mut f, label, iters))
 }
 
 /// Times `f` on `iters` new frames of random images and flow at its own input size, after
 /// filling its window: first streaming (the cache), then recomputing the whole window.
-pub fn time_forecaster(
-    f: &mut Forecaster,
-    network: String,
-    device: Device,
-    iters: usize,
-) -> ModelBench {
+pub fn time_forecaster(f: &mut Forecaster, network: String, iters: usize) -> ModelBench {
     tch::manual_seed(0);
-    let config = f.config().clone();
+    let device = f.device;
+    let config = f.config.clone();
     let (height, width) = (config.height, config.width);
     let horizons = f.horizons();
     f.reset();
@@ -112,7 +108,7 @@ pub fn time_forecaster(
     ModelBench {
         network,
         device: format!("{device:?}"),
-        precision: format!("{:?}", f.precision()),
+        precision: format!("{:?}", f.precision),
         threads: tch::get_num_threads(),
         height,
         width,
@@ -160,10 +156,10 @@ pub fn bench_weight_sets(
         for (label, set) in sets {
             let mut f = Forecaster::load(set, horizons, device, precision_on(device, precision))
                 .with_context(|| format!("loading the weight set {label}"))?;
-            rows.push(time_forecaster(&mut f, label.clone(), device, iters));
+            rows.push(time_forecaster(&mut f, label.clone(), iters));
             if mirror_tta {
                 f.set_mirror_tta(true);
-                rows.push(time_forecaster(&mut f, label.clone(), device, iters));
+                rows.push(time_forecaster(&mut f, label.clone(), iters));
             }
         }
     }

@@ -320,6 +320,15 @@ pub mod shipped {
 /// The value of `weights` that names the built-in networks.
 pub const BUILTIN_WEIGHTS: &str = "builtin";
 
+/// The weight set a `weights` value names: [`BUILTIN_WEIGHTS`] or a folder.
+pub fn weight_set_named(name: &std::path::Path) -> WeightSet {
+    if name.as_os_str() == BUILTIN_WEIGHTS {
+        WeightSet::Builtin
+    } else {
+        WeightSet::Folder(name.to_path_buf())
+    }
+}
+
 /// Point clouds of the forecasts (`sensor_msgs/PointCloud2` per horizon), as costmap layers
 /// and planners consume them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -507,11 +516,7 @@ impl NodeParams {
 
     /// The networks `weights` names.
     pub fn weight_set(&self) -> WeightSet {
-        if self.weights.as_os_str() == BUILTIN_WEIGHTS {
-            WeightSet::Builtin
-        } else {
-            WeightSet::Folder(self.weights.clone())
-        }
+        weight_set_named(&self.weights)
     }
 
     /// Parses the text of a ROS 2 params file (see [`NodeParams::from_file`]).
