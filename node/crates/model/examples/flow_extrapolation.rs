@@ -1,6 +1,6 @@
-//! How far the last observed optical flow, extrapolated at constant image velocity, carries
-//! frame t's depth to frame t+k (README: "Extrapolating the flow"): the true depth of t moved
-//! that way against the true depth of t+k, beside the true depth of t copied. It bounds what
+//! How far the last observed optical flow, extrapolated at constant image velocity, carries frame
+//! t's depth to frame t+k (models/EXPERIMENTS.md: "Extrapolating the flow"): the true depth of t
+//! moved that way against the true depth of t+k, beside the true depth of t copied. It bounds what
 //! a forecaster gains from seeding its feature warp with the flow.
 //!
 //! `cargo run --release --example flow_extrapolation -- DATA [SPLIT] [SCENES]`

@@ -1,5 +1,5 @@
-//! How good the motion hint is on its own (README: "A motion hint"): the depth that the
-//! previous frame's flow and the /tf motion triangulate for the current frame, against the
+//! How good the motion hint is on its own (models/EXPERIMENTS.md: "A motion hint"): the depth that
+//! the previous frame's flow and the /tf motion triangulate for the current frame, against the
 //! ground truth, with the bags' exact flow and with the built-in DIS flow.
 //!
 //! `cargo run --release --example motion_hint -- DATA [SPLIT] [SCENES]`

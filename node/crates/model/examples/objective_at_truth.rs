@@ -1,7 +1,7 @@
-//! Whether the Oracle's objective or its optimisation holds the depth back (README: "Traffic
-//! and the road plane"): the view synthesis' per-pixel photometric error with the
-//! Oracle's depth against the same error with the true depth, on the pixels where the
-//! Oracle is more than 25 % off.
+//! Whether the Oracle's objective or its optimisation holds the depth back (models/EXPERIMENTS.md:
+//! "Traffic and the road plane"): the view synthesis' per-pixel photometric error with the Oracle's
+//! depth against the same error with the true depth, on the pixels where the Oracle is more than
+//! 25 % off.
 //!
 //! `cargo run --release --example objective_at_truth -- DATA [SPLIT] [SCENES] [WEIGHTS]`
 //!

@@ -1,7 +1,7 @@
-//! How much per-pixel depth error the planner's view tolerates (README: "How much error the
-//! planner's view tolerates"): the true depth of each frame, multiplied by log-normal noise, against
-//! the same true depth, scored as `defnet eval` scores a forecast (`PlannerView`: the nearest
-//! obstacle in the default corridor within 15 %, and phantoms nearer than half).
+//! How much per-pixel depth error the planner's view tolerates (models/EXPERIMENTS.md: "How much
+//! error the planner's view tolerates"): the true depth of each frame, multiplied by log-normal
+//! noise, against the same true depth, scored as `defnet eval` scores a forecast (`PlannerView`:
+//! the nearest obstacle in the default corridor within 15 %, and phantoms nearer than half).
 //!
 //! `cargo run --release --example planner_noise -- DATA [SPLIT] [SCENES]`
 //!

@@ -1,5 +1,5 @@
 //! How well the sky head's parallax test tells true sky from surfaces, with the bags' exact
-//! flow and with the built-in DIS flow (README: "Sky heads and estimated flow").
+//! flow and with the built-in DIS flow (models/EXPERIMENTS.md: "Sky heads and estimated flow").
 //!
 //! `cargo run --release --example sky_labels -- DATA [SPLIT] [SCENES] [MIN_TRAVEL_M]`
 //!

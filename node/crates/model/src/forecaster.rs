@@ -168,10 +168,10 @@ impl Forecaster {
         }
     }
 
-    /// Test-time mirror averaging: every frame is also encoded mirrored (image and flow
-    /// flipped left to right), each head forecasts both, and the published logits are the
-    /// mean of the two, flipped back ([`mirror_average`]). Twice the compute; better depth
-    /// for weights trained with `--mirror` (README: "Mirror averaging"). Clears the cache.
+    /// Test-time mirror averaging: every frame is also encoded mirrored (image and flow flipped
+    /// left to right), each head forecasts both, and the published logits are the mean of the two,
+    /// flipped back ([`mirror_average`]). Twice the compute; better depth for weights trained with
+    /// `--mirror` (models/EXPERIMENTS.md: "Mirror averaging"). Clears the cache.
     pub fn set_mirror_tta(&mut self, on: bool) {
         self.mirror_tta = on;
         self.cache.clear();

@@ -130,10 +130,10 @@ const SKY_HEAD_CHANNELS: i64 = 16;
 /// (`max_depth`), beyond `far_depth`, so it is published +inf.
 pub const SKY_DISPARITY_LOGIT: f64 = -30.0;
 
-/// The sky logit of every pixel (positive: no surface within range), from the depth
-/// decoder's last features and the normalised image, three 3x3 convs. Its input is detached:
-/// the depth is trained by view synthesis only, and a label that pushed sky pixels through
-/// the shared features spread to the far surfaces beside them (README: A sky head).
+/// The sky logit of every pixel (positive: no surface within range), from the depth decoder's last
+/// features and the normalised image, three 3x3 convs. Its input is detached: the depth is trained
+/// by view synthesis only, and a label that pushed sky pixels through the shared features spread to
+/// the far surfaces beside them (models/EXPERIMENTS.md: "A sky head").
 #[derive(Debug)]
 struct SkyHead {
     convs: [nn::Conv2D; 3],

@@ -409,7 +409,7 @@ pub struct NodeParams {
     /// Test-time mirror averaging: the networks also run on every frame mirrored and the
     /// published depth is the mean of both passes' logits. Twice the model's compute, so off
     /// by default (on 2 CPU cores it cannot keep 10 Hz); it helps weights trained with
-    /// `--mirror` most (README: "Mirror averaging").
+    /// `--mirror` most (models/EXPERIMENTS.md: "Mirror averaging").
     pub mirror_tta: bool,
     /// Forecast horizons, frames; each needs its weights.
     pub horizons: Vec<usize>,
