@@ -6,7 +6,7 @@ defnet:
   ros__parameters:
     weights: builtin   # the shipped networks, compiled in; or a folder, relative to this file
     device: auto            # cuda when available, else cpu
-    precision: f32          # bf16 on CUDA, or on a CPU with native bf16 (emulated it is far slower); f16 on CUDA only
+    precision: f32          # bf16 on CUDA, or on a CPU with native bf16 (`defnet info`; emulated it is far slower); f16 on CUDA only
     cpu_threads: 1          # libtorch CPU threads (0: one per core); 1 halved latency on 2 cores
     horizons: [5, 10]
     output_resolution: camera

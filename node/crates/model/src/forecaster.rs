@@ -3,6 +3,7 @@
 //! window is complete.
 
 use super::config::ModelConfig;
+use super::cpu::CpuInfo;
 use super::data::{ego_motion_of, mirror_flow, mirror_pose};
 use super::eval::load_forecaster_on;
 use super::nets::{logit_to_depth, normalise, DeFNet, DeFNetOutput, Oracle};
@@ -387,6 +388,17 @@ impl Forecaster {
 fn check_precision(device: Device, precision: Precision) -> Result<()> {
     if precision == Precision::F16 && !device.is_cuda() {
         bail!("f16 inference needs CUDA (use f32 or bf16 on the CPU)");
+    }
+    if precision == Precision::Bf16 && !device.is_cuda() {
+        let cpu = CpuInfo::here();
+        // Not an error: the forecasts are right, only slow, and a benchmark may want the row.
+        if cpu.native_bf16 == Some(false) {
+            tracing::warn!(
+                cpu = %cpu.model,
+                "bf16 on a CPU without native bf16 (no avx512_bf16, amx_bf16 or avx_ne_convert): \
+                 libtorch emulates it, tens of times slower than f32; use precision f32 here"
+            );
+        }
     }
     Ok(())
 }

@@ -43,6 +43,7 @@
 //! ```
 
 pub mod config;
+pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecaster;

@@ -12,6 +12,8 @@ pub struct TorchInfo {
     pub cuda_devices: i64,
     /// Intra-op CPU threads libtorch uses.
     pub cpu_threads: i32,
+    /// Whether the CPU runs bf16 natively ([`crate::cpu::CpuInfo`]); None: unknown.
+    pub cpu_native_bf16: Option<bool>,
     /// Result of a small tensor computation on the default device, to prove the library works.
     pub smoke_test: f64,
 }
@@ -27,6 +29,7 @@ impl TorchInfo {
             cudnn_available: tch::Cuda::cudnn_is_available(),
             cuda_devices: tch::Cuda::device_count(),
             cpu_threads: tch::get_num_threads(),
+            cpu_native_bf16: crate::cpu::CpuInfo::here().native_bf16,
             smoke_test,
         }
     }
@@ -44,6 +47,12 @@ impl fmt::Display for TorchInfo {
         writeln!(f, "cudnn available: {}", self.cudnn_available)?;
         writeln!(f, "cuda devices: {}", self.cuda_devices)?;
         writeln!(f, "cpu threads: {}", self.cpu_threads)?;
+        let bf16 = match self.cpu_native_bf16 {
+            Some(true) => "yes",
+            Some(false) => "no (emulated: use f32 on this CPU)",
+            None => "unknown",
+        };
+        writeln!(f, "cpu native bf16: {bf16}")?;
         write!(
             f,
             "smoke test (sum of squares 0..9 = 285): {}",

@@ -407,22 +407,18 @@ pub struct NodeBenchReport {
 pub struct Machine {
     pub cpus: usize,
     pub cpu_model: String,
+    /// Whether the CPU runs bf16 natively (None: unknown): bf16 params are only worth
+    /// benchmarking where it does.
+    pub cpu_native_bf16: Option<bool>,
 }
 
 impl Machine {
     fn here() -> Self {
-        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|s| {
-                s.lines()
-                    .find(|l| l.starts_with("model name"))
-                    .and_then(|l| l.split(':').nth(1))
-                    .map(|m| m.trim().to_string())
-            })
-            .unwrap_or_default();
+        let cpu = defnet_model::cpu::CpuInfo::here();
         Machine {
             cpus: std::thread::available_parallelism().map_or(0, |n| n.get()),
-            cpu_model,
+            cpu_model: cpu.model,
+            cpu_native_bf16: cpu.native_bf16,
         }
     }
 }
@@ -562,9 +558,14 @@ pub fn markdown(report: &NodeBenchReport) -> String {
         }
     }
     s += &format!(
-        "\nMachine: {} ({} CPUs); bag {} (crc32 {}), params {}\n",
+        "\nMachine: {} ({} CPUs, native bf16: {}); bag {} (crc32 {}), params {}\n",
         report.machine.cpu_model,
         report.machine.cpus,
+        match report.machine.cpu_native_bf16 {
+            Some(true) => "yes",
+            Some(false) => "no",
+            None => "unknown",
+        },
         report.bag,
         report.bag_crc32,
         report.params_file
