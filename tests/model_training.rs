@@ -473,9 +473,9 @@ fn shipped_learned_pose_net_follows_the_bundled_drives_odometry() {
     )
     .unwrap()
     .expect("the bundled drive has /tf");
-    // Measured: cosine 0.997, spread 0.09 here (0.998 and 0.09 on the test split; the
-    // previous set 0.997 and 0.32 here); the paper's image-only pose net spread 0.41 on the
-    // previous test split.
+    // Measured: cosine 0.999, spread 0.05 here (0.995 and 0.09 on the test split; the set
+    // before the mirrored drives 0.997 and 0.09 here, the one before it 0.997 and 0.32); the
+    // paper's image-only pose net spread 0.41 on an earlier test split.
     assert!(check.pairs > 40, "{check:?}");
     assert!(check.direction_cos > 0.95, "{check:?}");
     assert!(check.scale_spread < 0.2, "{check:?}");
