@@ -14,7 +14,16 @@ pub struct CpuInfo {
 }
 
 /// Feature flags (x86 `flags`, aarch64 `Features`) that give libtorch's oneDNN bf16 kernels.
-const BF16_FLAGS: [&str; 4] = ["avx512_bf16", "amx_bf16", "avx_ne_convert", "bf16"];
+pub const BF16_FLAGS: [&str; 4] = ["avx512_bf16", "amx_bf16", "avx_ne_convert", "bf16"];
+
+/// How reports print [`CpuInfo::native_bf16`].
+pub fn bf16_label(native_bf16: Option<bool>) -> &'static str {
+    match native_bf16 {
+        Some(true) => "yes",
+        Some(false) => "no",
+        None => "unknown",
+    }
+}
 
 impl CpuInfo {
     /// This machine's; both fields empty where `/proc/cpuinfo` cannot be read.

@@ -395,8 +395,9 @@ fn check_precision(device: Device, precision: Precision) -> Result<()> {
         if cpu.native_bf16 == Some(false) {
             tracing::warn!(
                 cpu = %cpu.model,
-                "bf16 on a CPU without native bf16 (no avx512_bf16, amx_bf16 or avx_ne_convert): \
-                 libtorch emulates it, tens of times slower than f32; use precision f32 here"
+                "bf16 on a CPU without native bf16 (none of {}): libtorch emulates it, tens of \
+                 times slower than f32; use precision f32 here",
+                crate::cpu::BF16_FLAGS.join(", ")
             );
         }
     }

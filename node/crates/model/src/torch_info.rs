@@ -47,12 +47,12 @@ impl fmt::Display for TorchInfo {
         writeln!(f, "cudnn available: {}", self.cudnn_available)?;
         writeln!(f, "cuda devices: {}", self.cuda_devices)?;
         writeln!(f, "cpu threads: {}", self.cpu_threads)?;
-        let bf16 = match self.cpu_native_bf16 {
-            Some(true) => "yes",
-            Some(false) => "no (emulated: use f32 on this CPU)",
-            None => "unknown",
+        let hint = match self.cpu_native_bf16 {
+            Some(false) => " (emulated: use f32 on this CPU)",
+            _ => "",
         };
-        writeln!(f, "cpu native bf16: {bf16}")?;
+        let bf16 = crate::cpu::bf16_label(self.cpu_native_bf16);
+        writeln!(f, "cpu native bf16: {bf16}{hint}")?;
         write!(
             f,
             "smoke test (sum of squares 0..9 = 285): {}",

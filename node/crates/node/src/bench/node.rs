@@ -561,11 +561,7 @@ pub fn markdown(report: &NodeBenchReport) -> String {
         "\nMachine: {} ({} CPUs, native bf16: {}); bag {} (crc32 {}), params {}\n",
         report.machine.cpu_model,
         report.machine.cpus,
-        match report.machine.cpu_native_bf16 {
-            Some(true) => "yes",
-            Some(false) => "no",
-            None => "unknown",
-        },
+        defnet_model::cpu::bf16_label(report.machine.cpu_native_bf16),
         report.bag,
         report.bag_crc32,
         report.params_file
