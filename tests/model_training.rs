@@ -801,13 +801,25 @@ fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
         lr > lb + 1e-3,
         "loss without {lb}, with the road bound {lr}"
     );
-    // The plane is in metres: learned poses (up to scale) are refused.
-    let (ok, err) = train_oracle(
-        &bag,
-        &dir.path().join("learned"),
-        &["--steps", "1", "--road-bound", "1"],
+    // Learned poses (the drive without /tf): the plane takes its scale from each image's
+    // bottom rows, and the depth beyond it still pays.
+    let args = ["--steps", "1", "--seed", "3"];
+    let base = dir.path().join("learned_base");
+    let (ok, err) = train_oracle(&bag, &base, &args);
+    assert!(ok, "{err}");
+    let bound = dir.path().join("learned_bound");
+    let (ok, err) = train_oracle(&bag, &bound, &[&args[..], &["--road-bound", "1"]].concat());
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&bound)["options"]["pose_source"], "learned");
+    let ((lb, pb), (lr, pr)) = (first_step(&base), first_step(&bound));
+    assert!(
+        (pb - pr).abs() <= 1e-9 * pb,
+        "learned poses: photometric {pb} against {pr}"
     );
-    assert!(!ok && err.contains("road_bound"), "{err}");
+    assert!(
+        lr > lb + 1e-6,
+        "learned poses: loss without {lb}, with the road bound {lr}"
+    );
 }
 
 #[test]

@@ -702,9 +702,9 @@ struct TrainArgs {
     /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     sky_prior: f64,
-    /// Odometry poses: weight of the road-plane bound (below the horizon nothing lies beyond
-    /// the flat road the camera height below a level camera: what drives ahead stands on
-    /// it); 0 turns it off.
+    /// Weight of the road-plane bound (below the horizon nothing lies beyond the flat road
+    /// the camera height below a level camera: what drives ahead stands on it; with learned
+    /// poses the plane is scaled to the road in each image's bottom rows); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     road_bound: f64,
     /// Camera height above the road, metres (the road-plane bound's).

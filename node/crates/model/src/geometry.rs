@@ -347,10 +347,50 @@ pub fn road_plane_depth(
         .contiguous()
 }
 
+/// Per-image factor that carries `depth` (B x 1 x H x W, any scale: the learned-pose
+/// Oracle's, whose scale the view synthesis never sees) onto the flat road `road` of
+/// [`road_plane_depth`] (same shape): the median of `road / depth` over the bottom `rows`
+/// rows, where a level camera sees the road just ahead. B x 1 x 1 x 1. A median, so traffic
+/// on less than half of those pixels does not move it; pixels without a finite ratio (above
+/// the horizon, a depth of 0) are left out, and an image without any gets NaN, which
+/// [`crate::losses::near_bound`] treats as no bound.
+pub fn road_scale(depth: &Tensor, road: &Tensor, rows: i64) -> Tensor {
+    let (b, h) = (depth.size()[0], depth.size()[2]);
+    let rows = rows.clamp(1, h);
+    let band = |t: &Tensor| t.narrow(2, h - rows, rows).reshape([b, -1]);
+    let ratio = band(road) / band(depth);
+    let ratio = ratio.where_self(&ratio.isfinite(), &ratio.full_like(f64::NAN));
+    ratio.nanmedian_dim(1, false).0.view([b, 1, 1, 1])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Rotation3, Vector3};
+
+    #[test]
+    fn the_road_scale_maps_a_depth_of_any_scale_onto_the_road_and_ignores_a_car_on_it() {
+        // fy = 10, cy = 1, 1.5 m: rows 2 and 3 meet the road at 15 m and 7.5 m.
+        let k = t(&[10.0, 0.0, 2.0, 0.0, 10.0, 1.0, 0.0, 0.0, 1.0], &[1, 3, 3]);
+        let road = road_plane_depth(&k, 4, 3, 1.5, 0.0);
+        // The road at a third of its scale: the factor is 3 whatever the band.
+        let depth = &road / 3.0;
+        for rows in [1, 2] {
+            let s = road_scale(&depth, &road, rows);
+            assert_eq!(s.size(), [1, 1, 1, 1]);
+            assert!((s.double_value(&[0, 0, 0, 0]) - 3.0).abs() < 1e-5);
+        }
+        // A car on one of the three bottom pixels, nearer than the road: the median holds.
+        let car = depth.copy();
+        let _ = car.get(0).get(0).get(3).get(1).fill_(0.5);
+        assert!((road_scale(&car, &road, 1).double_value(&[0, 0, 0, 0]) - 3.0).abs() < 1e-5);
+        // Rows above the horizon carry no ratio; a band holding only those has no factor.
+        assert!((road_scale(&depth, &road, 4).double_value(&[0, 0, 0, 0]) - 3.0).abs() < 1e-5);
+        let sky = road_plane_depth(&k, 4, 3, 1.5, 5.0);
+        assert!(road_scale(&depth, &sky, 1)
+            .double_value(&[0, 0, 0, 0])
+            .is_nan());
+    }
 
     #[test]
     fn the_road_plane_is_where_a_ray_below_the_horizon_meets_the_ground() {

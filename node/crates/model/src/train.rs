@@ -6,7 +6,9 @@ use super::config::{ModelConfig, Preset};
 use super::data::{
     dataset_bags, ego_motion, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
 };
-use super::geometry::{above_horizon, motion_hint, parallax, rigid_flow, road_plane_depth};
+use super::geometry::{
+    above_horizon, motion_hint, parallax, rigid_flow, road_plane_depth, road_scale,
+};
 use super::losses::{
     far_prior, logit_prior, near_bound, pose_consistency, pyramid_photometric_loss, sky_bce,
     smoothness, LossWeights, Views,
@@ -260,12 +262,13 @@ pub struct TrainOptions {
     /// Oracle's head.
     #[serde(default)]
     pub sky_residual: bool,
-    /// Odometry poses: weight of the road-plane bound ([`near_bound`] against
-    /// [`road_plane_depth`]): below the horizon of a level camera no depth lies beyond the
-    /// flat road [`TrainOptions::camera_height_m`] below it. Traffic driving the ego's way
-    /// looks farther than it is to the view synthesis (it recedes while the ego follows);
-    /// its wheels stand on the road, so the road behind it bounds its depth. 0: off (files
-    /// from before it).
+    /// Weight of the road-plane bound ([`near_bound`] against [`road_plane_depth`]): below
+    /// the horizon of a level camera no depth lies beyond the flat road
+    /// [`TrainOptions::camera_height_m`] below it. Traffic driving the ego's way looks
+    /// farther than it is to the view synthesis (it recedes while the ego follows); its
+    /// wheels stand on the road, so the road behind it bounds its depth. With learned poses
+    /// the depth has no metric scale: the plane is scaled to the road in each image's
+    /// bottom rows ([`road_scale`]). 0: off (files from before it).
     #[serde(default)]
     pub road_bound: f64,
     /// The camera's height above the road, metres (the road-plane bound's).
@@ -282,6 +285,10 @@ fn default_camera_height_m() -> f64 {
 /// Rows below the horizon that the road-plane bound leaves for pitch and roll jitter, pixels
 /// at model resolution (the rendered drives pitch by at most 0.0075 rad, 0.55 px at 64x128).
 pub const ROAD_MARGIN_PX: f64 = 1.0;
+
+/// With learned poses the road-plane bound takes each image's scale from its bottom
+/// height / this many rows (8 of 64: 23-31 rows below the horizon, the road 3-5 m ahead).
+pub const ROAD_SCALE_ROWS_DIV: i64 = 8;
 
 fn topic_flow() -> FlowSource {
     FlowSource::Topic
@@ -691,6 +698,17 @@ fn view_synthesis_loss(
     if opt.road_bound > 0.0 && !opt.sky_head_only {
         let (h, w) = (logit.size()[2], logit.size()[3]);
         let road = road_plane_depth(&k, h, w, opt.camera_height_m, ROAD_MARGIN_PX);
+        // Learned poses leave the depth's scale free: the road just ahead gives each image
+        // one, and the bound then holds the rest of the image to that road's shape (the
+        // camera height cancels out).
+        let road = match pose {
+            None => road,
+            Some(_) => {
+                let raw = logit_to_depth(&logit.detach(), cfg.min_depth, cfg.max_depth);
+                let scale = road_scale(&raw, &road, (h / ROAD_SCALE_ROWS_DIV).max(1));
+                &road / scale
+            }
+        };
         loss += near_bound(logit, &depth_logit_bound(&road, cfg)) * opt.road_bound;
     }
     if let Some(pc) = pc {
@@ -1154,10 +1172,6 @@ pub fn train(
     anyhow::ensure!(
         !opt.flow_to_rgb || opt.use_flow,
         "flow_to_rgb reads the flow: it cannot be combined with the no-flow ablation"
-    );
-    anyhow::ensure!(
-        opt.road_bound == 0.0 || opt.pose_source == PoseSource::Odometry,
-        "road_bound needs odometry poses: the road plane lies in metres below the camera"
     );
     anyhow::ensure!(
         opt.camera_height_m > 0.0 && opt.camera_height_m.is_finite(),
