@@ -780,42 +780,39 @@ fn the_sky_prior_adds_to_the_loss_and_leaves_the_photometric_term() {
 fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);
-    // The same seed draws the same first batch; from scratch the depth starts at the prior,
-    // beyond the road a few metres ahead in the bottom rows, so the bound has something to
-    // pull.
-    let args = ["--steps", "1", "--seed", "3", "--pose-source", "odometry"];
-    let base = dir.path().join("base");
-    let (ok, err) = train_oracle(&full, &base, &args);
-    assert!(ok, "{err}");
-    let bound = dir.path().join("bound");
-    let (ok, err) = train_oracle(&full, &bound, &[&args[..], &["--road-bound", "1"]].concat());
-    assert!(ok, "{err}");
-    assert_eq!(oracle_json(&bound)["options"]["road_bound"], 1.0);
-    assert_eq!(oracle_json(&base)["options"]["road_bound"], 0.0);
-    let ((lb, pb), (lr, pr)) = (first_step(&base), first_step(&bound));
-    assert!(
-        (pb - pr).abs() <= 1e-9 * pb,
-        "photometric {pb} against {pr}"
+    // The same seed draws the same first batch, so the photometric term is equal and the
+    // loss is higher by what the bound adds: (loss without, loss with).
+    let with_and_without = |data: &Path, tag: &str, args: &[&str]| -> (f64, f64) {
+        let base = dir.path().join(format!("{tag}_base"));
+        let (ok, err) = train_oracle(data, &base, args);
+        assert!(ok, "{err}");
+        let bound = dir.path().join(format!("{tag}_bound"));
+        let (ok, err) = train_oracle(data, &bound, &[args, &["--road-bound", "1"]].concat());
+        assert!(ok, "{err}");
+        assert_eq!(oracle_json(&bound)["options"]["road_bound"], 1.0);
+        assert_eq!(oracle_json(&base)["options"]["road_bound"], 0.0);
+        assert_eq!(oracle_json(&bound)["options"]["pose_source"], tag);
+        let ((lb, pb), (lr, pr)) = (first_step(&base), first_step(&bound));
+        assert!(
+            (pb - pr).abs() <= 1e-9 * pb,
+            "{tag}: photometric {pb} against {pr}"
+        );
+        (lb, lr)
+    };
+    // From scratch the depth starts at the prior, beyond the road a few metres ahead in the
+    // bottom rows, so the bound has something to pull.
+    let (lb, lr) = with_and_without(
+        &full,
+        "odometry",
+        &["--steps", "1", "--seed", "3", "--pose-source", "odometry"],
     );
     assert!(
         lr > lb + 1e-3,
         "loss without {lb}, with the road bound {lr}"
     );
     // Learned poses (the drive without /tf): the plane takes its scale from each image's
-    // bottom rows, and the depth beyond it still pays.
-    let args = ["--steps", "1", "--seed", "3"];
-    let base = dir.path().join("learned_base");
-    let (ok, err) = train_oracle(&bag, &base, &args);
-    assert!(ok, "{err}");
-    let bound = dir.path().join("learned_bound");
-    let (ok, err) = train_oracle(&bag, &bound, &[&args[..], &["--road-bound", "1"]].concat());
-    assert!(ok, "{err}");
-    assert_eq!(oracle_json(&bound)["options"]["pose_source"], "learned");
-    let ((lb, pb), (lr, pr)) = (first_step(&base), first_step(&bound));
-    assert!(
-        (pb - pr).abs() <= 1e-9 * pb,
-        "learned poses: photometric {pb} against {pr}"
-    );
+    // bottom rows, so only the depth beyond the road's shape pays, and less.
+    let (lb, lr) = with_and_without(&bag, "learned", &["--steps", "1", "--seed", "3"]);
     assert!(
         lr > lb + 1e-6,
         "learned poses: loss without {lb}, with the road bound {lr}"
