@@ -632,11 +632,11 @@ fn view_synthesis_loss(
             .collect::<Vec<_>>(),
         device,
     );
-    let depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
+    let raw_depth = logit_to_depth(logit, cfg.min_depth, cfg.max_depth);
     let depth = if pose.is_some() {
-        unit_scale(&depth)
+        unit_scale(&raw_depth)
     } else {
-        depth
+        raw_depth.shallow_clone()
     };
     let photometric = |sources: &[Tensor], poses: &[Tensor]| {
         let views = Views {
@@ -704,8 +704,8 @@ fn view_synthesis_loss(
         let road = match pose {
             None => road,
             Some(_) => {
-                let raw = logit_to_depth(&logit.detach(), cfg.min_depth, cfg.max_depth);
-                let scale = road_scale(&raw, &road, (h / ROAD_SCALE_ROWS_DIV).max(1));
+                let rows = (h / ROAD_SCALE_ROWS_DIV).max(1);
+                let scale = road_scale(&raw_depth.detach(), &road, rows);
                 &road / scale
             }
         };
