@@ -913,11 +913,14 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     let o = forecast(&[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("sky_head"), "{err}");
-    // Learned poses: refused, naming the option.
-    let (ok, err) = train_oracle(
-        &bag,
-        &dir.path().join("learned"),
-        &["--steps", "1", "--sky-head", "1"],
-    );
-    assert!(!ok && err.contains("sky_head"), "{err}");
+    // Learned poses (the drive without /tf): the camera height puts the travel in metres,
+    // so the head trains there too.
+    let learned = dir.path().join("learned");
+    let (ok, err) = train_oracle(&bag, &learned, &["--steps", "1", "--sky-head", "1"]);
+    assert!(ok, "{err}");
+    let json = oracle_json(&learned);
+    assert_eq!(json["options"]["pose_source"], "learned", "{json}");
+    assert_eq!(json["config"]["sky_head"], true, "{json}");
+    let l = &log_of(&learned, "oracle")[0];
+    assert!(l["sky_head"].as_f64().unwrap() > 0.1, "{l}");
 }

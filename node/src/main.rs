@@ -714,9 +714,9 @@ struct TrainArgs {
     /// frames, from the input flow): above the flow's error.
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_MAX_PARALLAX_PX)]
     sky_parallax_px: f64,
-    /// Odometry poses: weight of the sky head's loss (a per-pixel "no surface within range"
-    /// output beside the depth, published as +inf; labels from the view synthesis, see the
-    /// README). Oracle stage: adds the head; forecast stage: needs an Oracle that has one.
+    /// Weight of the sky head's loss (a per-pixel "no surface within range" output beside the
+    /// depth, published as +inf; labels from the view synthesis, see the README; with learned
+    /// poses the camera height gives their travel in metres). Oracle stage: adds the head; forecast stage: needs an Oracle that has one.
     /// 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     sky_head: f64,

@@ -236,15 +236,16 @@ pub struct TrainOptions {
     /// flow's error: the rendered flow is exact, an estimated one is not.
     #[serde(default = "default_sky_max_parallax_px")]
     pub sky_max_parallax_px: f64,
-    /// Odometry poses: weight of the sky head's loss ([`ModelConfig::sky_head`]; an Oracle
+    /// Weight of the sky head's loss ([`ModelConfig::sky_head`]; an Oracle
     /// trained with it gets the head, and its forecasters inherit it). A balanced binary
     /// cross-entropy of the head's logit against self-supervised labels: sky where
     /// [`TrainOptions::sky_prior`] would push (its label, with the same thresholds), surface
     /// below the horizon of a level camera and wherever the input flow shows more than
     /// [`TrainOptions::sky_surface_parallax_px`] of parallax (finite depth, or an object that
     /// moves).
-    /// The rest is unlabelled. The head reads detached features, so the depth's own
-    /// training is the same with it or without. 0: off (files from before it).
+    /// The rest is unlabelled. With learned poses the sample's travel is put in metres by
+    /// [`metres_per_unit`] (the camera height). The head reads detached features, so the
+    /// depth's own training is the same with it or without. 0: off (files from before it).
     #[serde(default)]
     pub sky_head: f64,
     /// Only the sky head trains: every other variable keeps its initial weights (`init`),
@@ -286,8 +287,8 @@ fn default_camera_height_m() -> f64 {
 /// at model resolution (the rendered drives pitch by at most 0.0075 rad, 0.55 px at 64x128).
 pub const ROAD_MARGIN_PX: f64 = 1.0;
 
-/// With learned poses the road-plane bound takes each image's scale from its bottom
-/// height / this many rows (8 of 64: 23-31 rows below the horizon, the road 3-5 m ahead).
+/// With learned poses the road-plane bound and the sky labels take each image's scale from
+/// its bottom height / this many rows (8 of 64: 23-31 rows below the horizon, the road 3-5 m ahead).
 pub const ROAD_SCALE_ROWS_DIV: i64 = 8;
 
 fn topic_flow() -> FlowSource {
@@ -310,8 +311,10 @@ fn default_sky_max_parallax_px() -> f64 {
     DEFAULT_SKY_MAX_PARALLAX_PX
 }
 
-/// Travel over the widest baseline below which [`TrainOptions::sky_prior`] skips a sample,
-/// metres: a camera standing still sees everything match itself unwarped.
+/// Travel over the widest baseline below which [`TrainOptions::sky_prior`] and
+/// [`TrainOptions::sky_head`] skip a sample, metres: a camera standing still sees everything
+/// match itself unwarped. With learned poses the travel is in the depth's units and
+/// [`metres_per_unit`] puts it in metres.
 pub const SKY_MIN_TRAVEL_M: f64 = 1.0;
 
 /// Default of [`TrainOptions::sky_surface_parallax_px`], pixels: ten times the sky's.
@@ -657,8 +660,8 @@ fn view_synthesis_loss(
     let (mut photo, mask) = photometric(&sources, &poses);
     // For the sky prior and the sky head: pixels no baseline shows parallax for, and the
     // poses of the widest.
-    let sky_head = sky_logit.filter(|_| opt.sky_head > 0.0 && pose.is_none());
-    let sky = (opt.sky_prior > 0.0 || sky_head.is_some()) && pose.is_none();
+    let sky_head = sky_logit.filter(|_| opt.sky_head > 0.0);
+    let sky = (opt.sky_prior > 0.0 && pose.is_none()) || sky_head.is_some();
     let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
     if opt.wide_baseline > 0 {
@@ -703,11 +706,7 @@ fn view_synthesis_loss(
         // camera height cancels out).
         let road = match pose {
             None => road,
-            Some(_) => {
-                let rows = (h / ROAD_SCALE_ROWS_DIV).max(1);
-                let scale = road_scale(&raw_depth.detach(), &road, rows);
-                &road / scale
-            }
+            Some(_) => &road / metres_per_unit(&raw_depth, &k, opt.camera_height_m),
         };
         loss += near_bound(logit, &depth_logit_bound(&road, cfg)) * opt.road_bound;
     }
@@ -733,14 +732,18 @@ fn view_synthesis_loss(
             .narrow(1, 0, 3)
             .select(2, 3)
             .norm_scalaropt_dim(2, [1], false)
-            .ge(SKY_MIN_TRAVEL_M)
-            .to_kind(Kind::Float)
             .view([-1, 1, 1, 1]);
+        let travel_m = match pose {
+            None => travel,
+            Some(_) => travel * metres_per_unit(&depth, &k, opt.camera_height_m),
+        };
+        // A sample without a road band to scale it by (NaN) counts as standing still.
+        let travel = travel_m.ge(SKY_MIN_TRAVEL_M).to_kind(Kind::Float);
         // A textureless facade also matches itself unwarped; its flow still shows parallax.
         let shown = parallax(clean, &poses[1], &k);
         let still = shown.lt(opt.sky_max_parallax_px).to_kind(Kind::Float);
         let label = above_horizon(&k, h, w, SKY_MARGIN_PX) * unexplained * still * travel;
-        if opt.sky_prior > 0.0 {
+        if opt.sky_prior > 0.0 && pose.is_none() {
             let far = depth_to_logit(
                 0.5 * (cfg.far_depth + cfg.max_depth),
                 cfg.min_depth,
@@ -855,6 +858,16 @@ fn depth_logit_bound(depth: &Tensor, cfg: &ModelConfig) -> Tensor {
         &depth.lt(cfg.max_depth),
         &logit.full_like(f64::NEG_INFINITY),
     )
+}
+
+/// Metres per unit of `depth` (B x 1 x H x W) for each image, B x 1 x 1 x 1: the road plane
+/// of a level camera `camera_height_m` above a flat road, over the depth in the bottom
+/// [`ROAD_SCALE_ROWS_DIV`]-th of its rows (as the metric evaluation of learned poses scales
+/// by the camera height). NaN where that band holds no road. Detached.
+pub fn metres_per_unit(depth: &Tensor, k: &Tensor, camera_height_m: f64) -> Tensor {
+    let (h, w) = (depth.size()[2], depth.size()[3]);
+    let road = road_plane_depth(k, h, w, camera_height_m, ROAD_MARGIN_PX);
+    road_scale(&depth.detach(), &road, (h / ROAD_SCALE_ROWS_DIV).max(1))
 }
 
 /// `depth` (B x 1 x H x W) divided by each image's geometric mean, differentiated through,
@@ -1125,10 +1138,6 @@ pub fn train(
     };
     let opt = &opt;
     let pose_trains = opt.stage == Stage::Oracle;
-    anyhow::ensure!(
-        opt.sky_head == 0.0 || opt.pose_source == PoseSource::Odometry,
-        "sky_head needs odometry poses: its travel threshold is in metres"
-    );
     anyhow::ensure!(
         opt.sky_head == 0.0 || cfg.sky_head,
         "sky_head: the Oracle has no sky head (train one with sky_head first)"
@@ -1922,6 +1931,27 @@ mod tests {
             other[3],
             terms[3]
         );
+    }
+
+    #[test]
+    fn metres_per_unit_reads_the_camera_height_off_the_road_in_the_bottom_rows() {
+        let (h, w, height) = (16, 8, 1.5);
+        let k = Tensor::from_slice(&[8f32, 0.0, 4.0, 0.0, 8.0, 4.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
+        let road = road_plane_depth(&k, h, w, height, ROAD_MARGIN_PX);
+        // The same image at a quarter of the metres (unit-scaled depth), and one whose
+        // bottom rows are all above the horizon (no road to read a scale from).
+        let s = metres_per_unit(&(&road / 4.0), &k, height);
+        assert!((s.double_value(&[0, 0, 0, 0]) - 4.0).abs() < 1e-4, "{s}");
+        // 0.3 units of travel at 4 m per unit is the 1.2 m the sky labels ask for.
+        assert!(0.3 * s.double_value(&[0, 0, 0, 0]) >= SKY_MIN_TRAVEL_M);
+        let high =
+            Tensor::from_slice(&[8f32, 0.0, 4.0, 0.0, 8.0, 40.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
+        let none = metres_per_unit(
+            &Tensor::ones([1, 1, h, w], (Kind::Float, tch::Device::Cpu)),
+            &high,
+            height,
+        );
+        assert!(none.double_value(&[0, 0, 0, 0]).is_nan(), "{none}");
     }
 
     #[test]
