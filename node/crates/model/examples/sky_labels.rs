@@ -1,13 +1,15 @@
 //! How well the sky head's parallax test tells true sky from surfaces, with the bags' exact
 //! flow and with the built-in DIS flow (models/EXPERIMENTS.md: "Sky heads and estimated flow").
 //!
-//! `cargo run --release --example sky_labels -- DATA [SPLIT] [SCENES] [MIN_TRAVEL_M]`
+//! `cargo run --release --example sky_labels -- DATA [SPLIT] [SCENES] [MIN_TRAVEL_M] [POSE_NET]`
 //!
 //! For every frame pair (t, t+1) whose camera moved at least MIN_TRAVEL_M, and every pixel
 //! more than [`SKY_MARGIN_PX`] above the horizon, the parallax of the input flow against the
 //! flow of infinity under the /tf motion (what `--sky-parallax-px` and
 //! `--sky-surface-parallax-px` threshold), split by the ground truth: sky (+inf) and
-//! surfaces nearer than 80 m. Prints, per threshold, the share of each under it.
+//! surfaces nearer than 80 m. Prints, per threshold, the share of each under it. With
+//! POSE_NET (a learned-pose Oracle's `.safetensors`) the flow of infinity is that of the pose
+//! net's motion instead, as the labels see it with learned poses (/tf still picks the pairs).
 
 #[path = "common/mod.rs"]
 mod common;
@@ -17,7 +19,7 @@ use common::{Args, FLOWS};
 use defnet_model::config::ModelConfig;
 use defnet_model::data::relative_pose;
 use defnet_model::geometry::{above_horizon, parallax};
-use defnet_model::train::SKY_MARGIN_PX;
+use defnet_model::train::{load_pose_net, pair_flow, SKY_MARGIN_PX};
 use tch::{Kind, Tensor};
 
 /// Parallax thresholds, pixels between neighbouring frames.
@@ -26,13 +28,19 @@ const THRESHOLDS_PX: [f64; 8] = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0];
 const SURFACE_M: f64 = 80.0;
 
 fn main() -> Result<()> {
-    let args =
-        Args::parse("usage: sky_labels DATA [SPLIT (val)] [SCENES (16)] [MIN_TRAVEL_M (0.4)]")?;
+    let args = Args::parse(
+        "usage: sky_labels DATA [SPLIT (val)] [SCENES (16)] [MIN_TRAVEL_M (0.4)] [POSE_NET]",
+    )?;
     let min_travel: f64 = args
         .rest
         .first()
         .map_or(Ok(0.4), |s| s.parse())
         .context("MIN_TRAVEL_M: metres")?;
+    let pose_net = args
+        .rest
+        .get(1)
+        .map(|p| load_pose_net(std::path::PathBuf::from(p), tch::Device::Cpu))
+        .transpose()?;
     let cfg = ModelConfig::tiny(5);
     let (h, w) = (cfg.height, cfg.width);
     for (name, dis) in FLOWS {
@@ -56,7 +64,17 @@ fn main() -> Result<()> {
                 }
                 pairs += 1;
                 let gt = Tensor::from_slice(gt).view([1, 1, h, w]);
-                let shown = parallax(&seq.frames[t + 1].flow.unsqueeze(0), &pose.unsqueeze(0), &k);
+                let motion = match &pose_net {
+                    None => pose.unsqueeze(0),
+                    Some(net) => tch::no_grad(|| {
+                        let image = |i: usize| seq.frames[i].image.unsqueeze(0);
+                        let flow = net
+                            .uses_flow()
+                            .then(|| pair_flow(seq, t + 1, t).unsqueeze(0));
+                        net.forward(&image(t + 1), &image(t), flow.as_ref())
+                    }),
+                };
+                let shown = parallax(&seq.frames[t + 1].flow.unsqueeze(0), &motion, &k);
                 let sky = gt.isinf().to_kind(Kind::Float) * &up;
                 let surface = gt.lt(SURFACE_M).to_kind(Kind::Float) * &up;
                 let sum = |x: &Tensor| x.sum(Kind::Double).double_value(&[]);
