@@ -716,8 +716,8 @@ struct TrainArgs {
     sky_parallax_px: f64,
     /// Weight of the sky head's loss (a per-pixel "no surface within range" output beside the
     /// depth, published as +inf; labels from the view synthesis, see the README; with learned
-    /// poses the camera height gives their travel in metres). Oracle stage: adds the head; forecast stage: needs an Oracle that has one.
-    /// 0 turns it off.
+    /// poses the camera height gives their travel in metres). Oracle stage: adds the head;
+    /// forecast stage: needs an Oracle that has one. 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
     sky_head: f64,
     /// Only the sky head trains; the rest keeps its initial weights (`--init`).

@@ -288,7 +288,8 @@ fn default_camera_height_m() -> f64 {
 pub const ROAD_MARGIN_PX: f64 = 1.0;
 
 /// With learned poses the road-plane bound and the sky labels take each image's scale from
-/// its bottom height / this many rows (8 of 64: 23-31 rows below the horizon, the road 3-5 m ahead).
+/// its bottom height / this many rows (8 of 64: 23-31 rows below the horizon, the road 3-5 m
+/// ahead).
 pub const ROAD_SCALE_ROWS_DIV: i64 = 8;
 
 fn topic_flow() -> FlowSource {
@@ -661,6 +662,7 @@ fn view_synthesis_loss(
     // For the sky prior and the sky head: pixels no baseline shows parallax for, and the
     // poses of the widest.
     let sky_head = sky_logit.filter(|_| opt.sky_head > 0.0);
+    // The prior (refused with learned poses) pushes the raw depth to a metric far end.
     let sky = (opt.sky_prior > 0.0 && pose.is_none()) || sky_head.is_some();
     let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
@@ -1189,7 +1191,7 @@ pub fn train(
     );
     anyhow::ensure!(
         opt.sky_prior == 0.0 || opt.pose_source == PoseSource::Odometry,
-        "sky_prior needs odometry poses: its travel threshold is in metres"
+        "sky_prior needs odometry poses: it pushes the depth beyond far_depth in metres, and a learned-pose depth has no metric scale in training"
     );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
@@ -1938,12 +1940,12 @@ mod tests {
         let (h, w, height) = (16, 8, 1.5);
         let k = Tensor::from_slice(&[8f32, 0.0, 4.0, 0.0, 8.0, 4.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
         let road = road_plane_depth(&k, h, w, height, ROAD_MARGIN_PX);
-        // The same image at a quarter of the metres (unit-scaled depth), and one whose
-        // bottom rows are all above the horizon (no road to read a scale from).
+        // The road itself at a quarter of its metres, as a unit-scaled depth would be.
         let s = metres_per_unit(&(&road / 4.0), &k, height);
         assert!((s.double_value(&[0, 0, 0, 0]) - 4.0).abs() < 1e-4, "{s}");
         // 0.3 units of travel at 4 m per unit is the 1.2 m the sky labels ask for.
         assert!(0.3 * s.double_value(&[0, 0, 0, 0]) >= SKY_MIN_TRAVEL_M);
+        // A camera whose horizon lies below the image: no road to read a scale from.
         let high =
             Tensor::from_slice(&[8f32, 0.0, 4.0, 0.0, 8.0, 40.0, 0.0, 0.0, 1.0]).view([1, 3, 3]);
         let none = metres_per_unit(
