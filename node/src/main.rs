@@ -728,6 +728,11 @@ struct TrainArgs {
     /// is unlabelled.
     #[arg(long, default_value_t = defnet_model::train::DEFAULT_SKY_SURFACE_PARALLAX_PX)]
     sky_surface_parallax_px: f64,
+    /// With `--sky-head` and `--wide-baseline`: the sky head's labels also take for a surface
+    /// a pixel that the depth explains better than points at infinity do, by more than this
+    /// photometric error, against either wide source. 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    sky_wide_evidence: f64,
     /// Forecast stage, with `--sky-head`: each forecaster's sky head predicts a correction to
     /// the Oracle's sky of frame t (starting as Copy-Last's sky) instead of its own.
     #[arg(long)]
@@ -775,6 +780,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.sky_head = args.sky_head;
         o.sky_head_only = args.sky_head_only;
         o.sky_surface_parallax_px = args.sky_surface_parallax_px;
+        o.sky_wide_evidence = args.sky_wide_evidence;
         o.sky_residual = args.sky_residual;
         if let Stage::Forecast { k, .. } = &o.stage {
             o.steps = args.forecast_steps.unwrap_or(args.steps);

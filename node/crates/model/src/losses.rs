@@ -264,6 +264,25 @@ pub fn sky_bce(logit: &Tensor, sky: &Tensor, surface: &Tensor) -> Tensor {
     mean_over(logit.neg().softplus(), sky) + mean_over(logit.softplus(), surface)
 }
 
+/// How much better the target's `depth` explains `source` than points at infinity do: the
+/// photometric error of the source warped at infinity (`T_source_target`'s rotation alone)
+/// minus that of the source warped with `depth`, B x 1 x H x W; 0 where the depth's warp
+/// leaves the source. Over a wide baseline a textured surface 40 m away moves several pixels
+/// and scores high, while the sky (matching itself under any pose) scores about 0, and a
+/// pixel the depth explains worse than infinity scores below 0.
+pub fn parallax_evidence(
+    target: &Tensor,
+    source: &Tensor,
+    depth: &Tensor,
+    t_source_target: &Tensor,
+    k: &Tensor,
+    w: &LossWeights,
+) -> Tensor {
+    let (warped, valid) = inverse_warp(source, depth, t_source_target, k);
+    let (at_infinity, _) = inverse_warp(source, &(depth.ones_like() * 1e6), t_source_target, k);
+    (photometric_error(&at_infinity, target, w) - photometric_error(&warped, target, w)) * valid
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -283,6 +302,40 @@ mod tests {
         assert!((at([4.0, -4.0, 9.0]) - right).abs() < 1e-9);
         // At logit 0 each labelled pixel costs ln 2, halved by the +1 of its mean.
         assert!((at([0.0, 0.0, 0.0]) - 2f64.ln()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn parallax_evidence_is_high_for_a_near_textured_plane_and_zero_for_the_sky() {
+        // fx = 50 px; the source camera sits 1 m to the right: a plane 10 m away moves 5 px.
+        let (h, w) = (16i64, 32i64);
+        let k = Tensor::from_slice(&[50f32, 0., 15.5, 0., 50., 7.5, 0., 0., 1.]).view([1, 3, 3]);
+        let mut t = [0f32; 16];
+        for i in 0..4 {
+            t[i * 5] = 1.0;
+        }
+        t[3] = -1.0;
+        let t_source_target = Tensor::from_slice(&t).view([1, 4, 4]);
+        let texture = |shift: f64| {
+            let u = Tensor::arange(w, (Kind::Float, tch::Device::Cpu)).view([1, 1, 1, w]) + shift;
+            let v = Tensor::arange(h, (Kind::Float, tch::Device::Cpu)).view([1, 1, h, 1]);
+            let a: Tensor = (&u * 0.9 + &v * 0.3).sin() * 0.25 + (&u * 2.1).sin() * 0.2 + 0.5;
+            a.expand([1, 3, h, w], false)
+        };
+        let lw = LossWeights::monodepth2();
+        let interior = |e: &Tensor| e.narrow(3, 8, 16).narrow(2, 4, 8);
+        // The plane: the source shows the target's texture 5 px further along.
+        let (target, source) = (texture(0.0), texture(5.0));
+        let plane = Tensor::ones([1, 1, h, w], (Kind::Float, tch::Device::Cpu)) * 10.0;
+        let e = parallax_evidence(&target, &source, &plane, &t_source_target, &k, &lw);
+        let low = interior(&e).min().double_value(&[]);
+        assert!(low > 0.05, "a textured plane 5 px away scores {low}");
+        // The sky: the source matches the target unwarped; a far depth scores 0, a depth
+        // that places it near scores below 0 (never evidence of a surface).
+        let far = plane.ones_like() * 1e5;
+        let e = parallax_evidence(&target, &target, &far, &t_source_target, &k, &lw);
+        assert!(interior(&e).abs().max().double_value(&[]) < 1e-3);
+        let e = parallax_evidence(&target, &target, &plane, &t_source_target, &k, &lw);
+        assert!(interior(&e).max().double_value(&[]) < -0.05);
     }
 
     #[test]

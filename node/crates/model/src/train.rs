@@ -10,8 +10,8 @@ use super::geometry::{
     above_horizon, motion_hint, parallax, rigid_flow, road_plane_depth, road_scale,
 };
 use super::losses::{
-    far_prior, logit_prior, near_bound, pose_consistency, pyramid_photometric_loss, sky_bce,
-    smoothness, LossWeights, Views,
+    far_prior, logit_prior, near_bound, parallax_evidence, pose_consistency,
+    pyramid_photometric_loss, sky_bce, smoothness, LossWeights, Views,
 };
 use super::nets::{
     logit_to_depth, mirror_average, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH,
@@ -258,6 +258,14 @@ pub struct TrainOptions {
     /// (or a surface just short of infinity) labels neither.
     #[serde(default = "default_sky_surface_parallax_px")]
     pub sky_surface_parallax_px: f64,
+    /// With [`TrainOptions::sky_head`] and [`TrainOptions::wide_baseline`]: the sky head's
+    /// labels also take for a surface a pixel whose [`parallax_evidence`] against either
+    /// wide source exceeds this (photometric error, the loss's units). Over the wide
+    /// baseline a surface short of infinity moves several pixels, while the neighbouring
+    /// frames' parallax test sees it move less than the input flow's (or the pose net's)
+    /// error. 0: off (files from before it).
+    #[serde(default)]
+    pub sky_wide_evidence: f64,
     /// Forecast stage, with [`TrainOptions::sky_head`]: the forecaster's sky head corrects
     /// the Oracle's sky of frame t ([`ModelConfig::sky_residual`]) instead of inheriting the
     /// Oracle's head.
@@ -403,6 +411,7 @@ impl TrainOptions {
             sky_head: 0.0,
             sky_head_only: false,
             sky_surface_parallax_px: DEFAULT_SKY_SURFACE_PARALLAX_PX,
+            sky_wide_evidence: 0.0,
             sky_residual: false,
             road_bound: 0.0,
             camera_height_m: default_camera_height_m(),
@@ -666,6 +675,7 @@ fn view_synthesis_loss(
     let sky = (opt.sky_prior > 0.0 && pose.is_none()) || sky_head.is_some();
     let mut unexplained = sky.then(|| 1.0 - mask.detach());
     let mut widest = poses[1].shallow_clone();
+    let mut wide_evidence = None;
     if opt.wide_baseline > 0 {
         let n = opt.wide_baseline;
         let wide: Vec<(usize, usize, [usize; 2])> = batch
@@ -684,6 +694,15 @@ fn view_synthesis_loss(
                 })
             }),
         };
+        if sky_head.is_some() && opt.sky_wide_evidence > 0.0 {
+            wide_evidence = tch::no_grad(|| {
+                sources
+                    .iter()
+                    .zip(&wide_poses)
+                    .map(|(s, p)| parallax_evidence(&target, s, &depth, p, &k, &opt.weights))
+                    .reduce(|a, b| a.maximum(&b))
+            });
+        }
         let (wide_photo, wide_mask) = photometric(&sources, &wide_poses);
         photo += wide_photo;
         if let Some(u) = &mut unexplained {
@@ -757,7 +776,10 @@ fn view_synthesis_loss(
             // Below the horizon nothing is sky (a level camera on a flat road); a pixel whose
             // flow is not that of infinity is at finite depth or moves: not sky either.
             let below: Tensor = 1.0 - above_horizon(&k, h, w, -SKY_MARGIN_PX);
-            let moves = shown.gt(opt.sky_surface_parallax_px).to_kind(Kind::Float);
+            let mut moves = shown.gt(opt.sky_surface_parallax_px).to_kind(Kind::Float);
+            if let Some(e) = &wide_evidence {
+                moves = moves.maximum(&e.gt(opt.sky_wide_evidence).to_kind(Kind::Float));
+            }
             let surface = below.maximum(&moves);
             let bce = sky_bce(sky, &label, &surface);
             sky_err = bce.double_value(&[]);
