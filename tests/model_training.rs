@@ -923,4 +923,24 @@ fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     assert_eq!(json["config"]["sky_head"], true, "{json}");
     let l = &log_of(&learned, "oracle")[0];
     assert!(l["sky_head"].as_f64().unwrap() > 0.1, "{l}");
+    // Surface labels over the wide baseline: refused without one (they would do nothing),
+    // trained with one.
+    let evidence = [
+        "--steps",
+        "1",
+        "--sky-head",
+        "1",
+        "--sky-wide-evidence",
+        "0.02",
+    ];
+    let (ok, err) = train_oracle(&bag, &learned, &evidence);
+    assert!(!ok && err.contains("wide_baseline"), "{err}");
+    let (ok, err) = train_oracle(
+        &bag,
+        &learned,
+        &[&evidence[..], &["--wide-baseline", "2"]].concat(),
+    );
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&learned)["options"]["sky_wide_evidence"], 0.02);
+    assert!(log_of(&learned, "oracle")[0]["sky_head"].as_f64().unwrap() > 0.1);
 }

@@ -1215,6 +1215,15 @@ pub fn train(
         opt.sky_prior == 0.0 || opt.pose_source == PoseSource::Odometry,
         "sky_prior needs odometry poses: it pushes the depth beyond far_depth in metres, and a learned-pose depth has no metric scale in training"
     );
+    anyhow::ensure!(
+        opt.sky_wide_evidence == 0.0
+            || (opt.sky_wide_evidence > 0.0 && opt.sky_head > 0.0 && opt.wide_baseline > 0),
+        "sky_wide_evidence labels the sky head over the wide baseline: it needs a positive value, \
+         sky_head > 0 and wide_baseline > 0, got {} with sky_head {} and wide_baseline {}",
+        opt.sky_wide_evidence,
+        opt.sky_head,
+        opt.wide_baseline
+    );
     let bags = dataset_bags(data, "train")?;
     anyhow::ensure!(!bags.is_empty(), "no training bags in {}", data.display());
     let mut seqs: Vec<Sequence> = bags
