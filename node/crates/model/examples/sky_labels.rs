@@ -19,7 +19,7 @@ use common::{Args, FLOWS};
 use defnet_model::config::ModelConfig;
 use defnet_model::data::relative_pose;
 use defnet_model::geometry::{above_horizon, parallax};
-use defnet_model::train::{load_pose_net, pair_flow, SKY_MARGIN_PX};
+use defnet_model::train::{load_pose_net, pose_net_pairs, SKY_MARGIN_PX};
 use tch::{Kind, Tensor};
 
 /// Parallax thresholds, pixels between neighbouring frames.
@@ -67,11 +67,10 @@ fn main() -> Result<()> {
                 let motion = match &pose_net {
                     None => pose.unsqueeze(0),
                     Some(net) => tch::no_grad(|| {
-                        let image = |i: usize| seq.frames[i].image.unsqueeze(0);
-                        let flow = net
-                            .uses_flow()
-                            .then(|| pair_flow(seq, t + 1, t).unsqueeze(0));
-                        net.forward(&image(t + 1), &image(t), flow.as_ref())
+                        let pair = [(0, t + 1, t)];
+                        pose_net_pairs(net, std::slice::from_ref(seq), &pair, tch::Device::Cpu)
+                            .remove(0)
+                            .unsqueeze(0)
                     }),
                 };
                 let shown = parallax(&seq.frames[t + 1].flow.unsqueeze(0), &motion, &k);

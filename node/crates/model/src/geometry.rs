@@ -192,11 +192,16 @@ pub fn rigid_flow(target_depth: &Tensor, t_other_target: &Tensor, k: &Tensor) ->
     (uv - grid.unsqueeze(0)).view([b, 2, h, w])
 }
 
+/// The depth that stands for infinity (metres, or the unit-scaled depth's units): far enough
+/// that any translation of a drive moves it by a negligible fraction of a pixel, so warping
+/// with it leaves the rotation alone.
+pub const INFINITE_DEPTH: f64 = 1e6;
+
 /// How far an observed flow (B x 2 x H x W, pixels, on the target's grid into the other
 /// frame) departs from the flow of points at infinity under `T_other_target` (the rotation's
 /// alone): the parallax a static point shows, B x 1 x H x W pixels. 0 for the sky.
 pub fn parallax(flow: &Tensor, t_other_target: &Tensor, k: &Tensor) -> Tensor {
-    let far = flow.narrow(1, 0, 1).ones_like() * 1e6;
+    let far = flow.narrow(1, 0, 1).ones_like() * INFINITE_DEPTH;
     (flow - rigid_flow(&far, t_other_target, k))
         .square()
         .sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
@@ -523,7 +528,11 @@ mod tests {
         assert!(max_abs(&(f.select(1, 0) - 3.0)) < 1e-4);
         assert!(max_abs(&f.select(1, 1)) < 1e-4);
         // Far away a translation shows no parallax: the flow is the rotation's alone.
-        let far = Tensor::full([1, 1, h, w], 1e6, (Kind::Float, tch::Device::Cpu));
+        let far = Tensor::full(
+            [1, 1, h, w],
+            INFINITE_DEPTH,
+            (Kind::Float, tch::Device::Cpu),
+        );
         let rot = transform_from_parameters(
             &t(&[0.0, 0.02, 0.0], &[1, 3]),
             &t(&[0.0, 0.0, 0.0], &[1, 3]),

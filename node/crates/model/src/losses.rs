@@ -7,7 +7,7 @@
 
 use super::geometry::{
     inverse_warp, invert_transform, parameters_from_transform, scale_intrinsics,
-    transform_from_parameters,
+    transform_from_parameters, INFINITE_DEPTH,
 };
 use tch::{Kind, Tensor};
 
@@ -279,7 +279,12 @@ pub fn parallax_evidence(
     w: &LossWeights,
 ) -> Tensor {
     let (warped, valid) = inverse_warp(source, depth, t_source_target, k);
-    let (at_infinity, _) = inverse_warp(source, &(depth.ones_like() * 1e6), t_source_target, k);
+    let (at_infinity, _) = inverse_warp(
+        source,
+        &(depth.ones_like() * INFINITE_DEPTH),
+        t_source_target,
+        k,
+    );
     (photometric_error(&at_infinity, target, w) - photometric_error(&warped, target, w)) * valid
 }
 

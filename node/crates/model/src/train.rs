@@ -556,7 +556,7 @@ const POSE_CHUNK: usize = 32;
 /// The pose net's `T_source_target` (4 x 4 each) for (sequence, source, target) pairs of
 /// neighbouring frames, batched. Run it without gradient: the pose net trains on the
 /// view synthesis' own neighbouring pairs.
-fn pose_net_pairs(
+pub fn pose_net_pairs(
     net: &PoseNet,
     seqs: &[Sequence],
     pairs: &[(usize, usize, usize)],
