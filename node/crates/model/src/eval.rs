@@ -351,6 +351,8 @@ pub struct Evaluation {
     pub scenes: SceneTable,
     /// The planner's view per (horizon, method), metric scale.
     pub planner: BTreeMap<(String, String), PlannerView>,
+    /// The same per scene (bag name), for intervals over scenes.
+    pub planner_scenes: BTreeMap<(String, String), BTreeMap<String, PlannerView>>,
     /// Forecast images evaluated.
     pub images: usize,
     /// Where the AbsRel comes from, per (horizon, method), metric scale (Oracle and DeFNet).
@@ -371,6 +373,7 @@ impl Evaluation {
             markdown(&self.table),
             scene_markdown(&self.scenes),
             planner_markdown(&self.planner, &self.corridor),
+            planner_scene_markdown(&self.planner_scenes),
             breakdown_markdown(&self.breakdown),
         ]
         .concat()
@@ -392,6 +395,11 @@ impl Evaluation {
             "table": self.table,
             "scenes": scenes,
             "planner": planner,
+            "planner_scenes": self
+                .planner_scenes
+                .iter()
+                .map(|((k, m), v)| (format!("{k}/{m}"), v))
+                .collect::<BTreeMap<String, _>>(),
             "sky_thresholds": self.sky_thresholds,
             "mirror_tta": self.mirror_tta,
             "corridor": {
@@ -596,6 +604,26 @@ impl PlannerView {
     pub fn within_fraction(&self) -> f64 {
         self.within_15 as f64 / self.forecasts.max(1) as f64
     }
+
+    /// Adds `other`'s counts (another scene's).
+    pub fn merge(&mut self, other: &PlannerView) {
+        self.forecasts += other.forecasts;
+        self.within_15 += other.within_15;
+        self.phantoms += other.phantoms;
+        self.sky_pixels += other.sky_pixels;
+        self.sky_as_surface += other.sky_as_surface;
+        self.sky_as_surface_at_skyline += other.sky_as_surface_at_skyline;
+        self.surface_pixels += other.surface_pixels;
+        self.surface_as_sky += other.surface_as_sky;
+        self.surface_as_sky_near += other.surface_as_sky_near;
+        self.surface_as_sky_at_skyline += other.surface_as_sky_at_skyline;
+        self.nearer += other.nearer;
+        self.farther += other.farther;
+        self.nearer_from.sky += other.nearer_from.sky;
+        self.nearer_from.ground += other.nearer_from.ground;
+        self.nearer_from.obstacle += other.nearer_from.obstacle;
+        self.nearer_from.outside += other.nearer_from.outside;
+    }
 }
 
 impl MissCause {
@@ -677,22 +705,82 @@ pub fn planner_markdown(
     s
 }
 
+/// Markdown of the planner's view over scenes (goals 4 and 5): per (horizon, method), the
+/// pooled shares of forecasts whose nearest obstacle is within 15 % of the truth's and of
+/// phantoms (nearer than half), of true sky published as a surface nearer than 80 m and of
+/// surfaces nearer than 80 m published as +inf, each with its 95 % bootstrap interval over
+/// scenes ([`bootstrap_ratio`]).
+pub fn planner_scene_markdown(
+    scenes: &BTreeMap<(String, String), BTreeMap<String, PlannerView>>,
+) -> String {
+    type Share = fn(&PlannerView) -> (usize, usize);
+    const SHARES: [(Share, usize); 4] = [
+        (|p| (p.within_15, p.forecasts), 3),
+        (|p| (p.phantoms, p.forecasts), 3),
+        (|p| (p.sky_as_surface, p.sky_pixels), 3),
+        (|p| (p.surface_as_sky, p.surface_pixels), 4),
+    ];
+    let mut s = String::new();
+    for ((k, method), v) in scenes {
+        let cells: Vec<String> = SHARES
+            .iter()
+            .map(|&(share, digits)| {
+                let pairs: Vec<(f64, f64)> = v
+                    .values()
+                    .map(|p| {
+                        let (n, d) = share(p);
+                        (n as f64, d as f64)
+                    })
+                    .collect();
+                bootstrap_ratio(&pairs, 2000, 0).map_or_else(String::new, |(r, lo, hi)| {
+                    format!("{r:.digits$} [{lo:.digits$}, {hi:.digits$}]")
+                })
+            })
+            .collect();
+        if s.is_empty() {
+            s += &format!(
+                "\n**Planner's view over {} scenes** (pooled share [95 % bootstrap interval over scenes])\n\n| horizon | method | within 15 % | phantoms | sky as surface < 80 m | surface < 80 m as +inf |\n|---|---|---|---|---|---|\n",
+                v.len()
+            );
+        }
+        s += &format!("| {k} | {method} | {} |\n", cells.join(" | "));
+    }
+    s
+}
+
+/// A pooled ratio `sum(num) / sum(den)` over scenes given as `(num, den)`, and its 95 %
+/// percentile-bootstrap interval (scenes resampled, `resamples` draws, fixed `seed`):
+/// `(ratio, low, high)`; `None` without scenes or when the denominators sum to 0.
+pub fn bootstrap_ratio(
+    scenes: &[(f64, f64)],
+    resamples: usize,
+    seed: u64,
+) -> Option<(f64, f64, f64)> {
+    use rand::{RngExt, SeedableRng};
+    let ratio = |it: &mut dyn Iterator<Item = (f64, f64)>| {
+        let (n, d) = it.fold((0.0, 0.0), |(n, d), (a, b)| (n + a, d + b));
+        (d > 0.0).then(|| n / d)
+    };
+    let whole = ratio(&mut scenes.iter().copied())?;
+    let n = scenes.len();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut draws: Vec<f64> = (0..resamples.max(1))
+        .filter_map(|_| ratio(&mut (0..n).map(|_| scenes[rng.random_range(0..n)])))
+        .collect();
+    if draws.is_empty() {
+        return None;
+    }
+    draws.sort_by(f64::total_cmp);
+    let at = |q: f64| draws[((draws.len() - 1) as f64 * q).round() as usize];
+    Some((whole, at(0.025), at(0.975)))
+}
+
 /// Mean and 95 % percentile-bootstrap interval over scenes (`resamples` draws with a fixed
 /// seed, so the interval is reproducible): `(mean, low, high)`; `None` without values.
 pub fn bootstrap_mean(values: &[f64], resamples: usize, seed: u64) -> Option<(f64, f64, f64)> {
-    use rand::{RngExt, SeedableRng};
-    if values.is_empty() {
-        return None;
-    }
-    let n = values.len();
-    let mean = values.iter().sum::<f64>() / n as f64;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut draws: Vec<f64> = (0..resamples.max(1))
-        .map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64)
-        .collect();
-    draws.sort_by(f64::total_cmp);
-    let at = |q: f64| draws[((draws.len() - 1) as f64 * q).round() as usize];
-    Some((mean, at(0.025), at(0.975)))
+    // A mean is the pooled ratio of the values over one unit each.
+    let scenes: Vec<(f64, f64)> = values.iter().map(|&v| (v, 1.0)).collect();
+    bootstrap_ratio(&scenes, resamples, seed)
 }
 
 /// Per-scene differences `a - b` over the scenes both have (paired).
@@ -813,11 +901,13 @@ pub fn evaluate(
     let mut images = 0;
     let (h, w) = (cfg.height, cfg.width);
     let mut per_scene: SceneTable = BTreeMap::new();
-    let mut planner: BTreeMap<(String, String), PlannerView> = BTreeMap::new();
+    let mut planner_scenes: BTreeMap<(String, String), BTreeMap<String, PlannerView>> =
+        BTreeMap::new();
     let mut breakdown: BTreeMap<(String, String), ErrorBreakdown> = BTreeMap::new();
     for bag in &bags {
         let seq = load_sequence_with(bag, &cfg, DepthLabels::Load, super::train::dis_of(flow))?;
         let mut local: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
+        let mut planner: BTreeMap<(String, String), PlannerView> = BTreeMap::new();
         let n = seq.frames.len();
         tch::no_grad(|| -> Result<()> {
             // Each frame is encoded once; forecasts reuse the cached features.
@@ -1095,6 +1185,12 @@ pub fn evaluate(
                 .insert(seq.name.clone(), m.get().abs_rel);
             means.entry(key).or_default().merge(&m);
         }
+        for (key, p) in planner {
+            planner_scenes
+                .entry(key)
+                .or_default()
+                .insert(seq.name.clone(), p);
+        }
     }
     let mut table: Table = BTreeMap::new();
     for ((scale, k, method), m) in means {
@@ -1108,7 +1204,15 @@ pub fn evaluate(
     Ok(Evaluation {
         table,
         scenes: per_scene,
-        planner,
+        planner: planner_scenes
+            .iter()
+            .map(|(key, scenes)| {
+                let mut all = PlannerView::default();
+                scenes.values().for_each(|p| all.merge(p));
+                (key.clone(), all)
+            })
+            .collect(),
+        planner_scenes,
         images,
         breakdown,
         sky_thresholds,
@@ -1524,6 +1628,43 @@ mod tests {
         // A surface at 50 m published as +inf scores as 80 m; NaN (unknown) is left out.
         let m = Metrics::of(&[50.0, 10.0], &[f32::INFINITY, f32::NAN]).unwrap();
         assert!((m.abs_rel - 0.6).abs() < 1e-9, "{m:?}");
+    }
+
+    #[test]
+    fn pooled_ratio_weighs_scenes_by_their_pixels_and_its_interval_holds_it() {
+        // 1 of 10 and 30 of 100: pooled 31 / 110, not the mean of 0.1 and 0.3.
+        let scenes = [(1.0, 10.0), (30.0, 100.0)];
+        let (r, lo, hi) = bootstrap_ratio(&scenes, 2000, 0).expect("scenes");
+        assert!((r - 31.0 / 110.0).abs() < 1e-12);
+        assert!(lo <= r && r <= hi);
+        assert!(
+            (lo - 0.1).abs() < 1e-12 && (hi - 0.3).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        assert!(bootstrap_ratio(&[(0.0, 0.0)], 100, 0).is_none());
+        // Per-scene views merge into the counts of one view over both.
+        let (h, w, intr, gt) = road_and_wall();
+        let (mut a, mut b, mut both) = (
+            PlannerView::default(),
+            PlannerView::default(),
+            PlannerView::default(),
+        );
+        let near: Vec<f32> = gt.iter().map(|d| d * 0.4).collect();
+        a.add(&gt, &gt, (w as u32, h as u32), intr);
+        b.add(&gt, &near, (w as u32, h as u32), intr);
+        both.add(&gt, &gt, (w as u32, h as u32), intr);
+        both.add(&gt, &near, (w as u32, h as u32), intr);
+        let scenes = BTreeMap::from([(
+            ("k5".to_string(), "defnet".to_string()),
+            BTreeMap::from([("s0".to_string(), a), ("s1".to_string(), b)]),
+        )]);
+        // Of two scenes of one forecast each, one phantom: pooled 0.5, the interval [0, 1].
+        let md = planner_scene_markdown(&scenes);
+        assert!(md.contains("over 2 scenes"), "{md}");
+        assert!(md.contains("| 0.500 [0.000, 1.000] |"), "{md}");
+        a.merge(&b);
+        assert_eq!(a, both);
+        assert_eq!((a.forecasts, a.phantoms), (2, 1));
     }
 
     #[test]
