@@ -964,6 +964,7 @@ pub fn evaluate(
                         &logit,
                         published_sky.as_ref(),
                         oracle.decoder.sky_threshold(),
+                        oracle.decoder.surface_cap_logit(),
                     );
                     (
                         logit_to_depth(&published, cfg.min_depth, cfg.max_depth),

@@ -118,6 +118,9 @@ pub struct DepthDecoder {
     motion_hint: bool,
     sky: Option<SkyHead>,
     sky_threshold: f64,
+    /// With a sky head, the lowest disparity logit a surface is published at
+    /// ([`DepthDecoder::with_range_cap`]); `-inf` for none.
+    surface_cap_logit: f64,
 }
 
 /// Name of the sky head's variables' folder under the depth decoder's.
@@ -197,13 +200,35 @@ fn image_like(image: &Tensor, x: &Tensor) -> Tensor {
 }
 
 /// The published disparity logit: `logit` with the pixels whose `sky` logit lies above
-/// `threshold` set to [`SKY_DISPARITY_LOGIT`] (so +inf once published); `logit` itself
-/// without a sky head.
-pub fn sky_to_far(logit: &Tensor, sky: Option<&Tensor>, threshold: f64) -> Tensor {
+/// `threshold` set to [`SKY_DISPARITY_LOGIT`] (so +inf once published) and the others
+/// floored at `surface_cap` (a pixel the head calls a surface within range is published
+/// within range, [`depth_to_logit`] of [`range_cap_depth`]); `logit` itself without a sky
+/// head.
+pub fn sky_to_far(
+    logit: &Tensor,
+    sky: Option<&Tensor>,
+    threshold: f64,
+    surface_cap: f64,
+) -> Tensor {
     match sky {
-        Some(sky) => logit.where_self(&sky.le(threshold), &logit.full_like(SKY_DISPARITY_LOGIT)),
+        Some(sky) => logit
+            .clamp_min(surface_cap)
+            .where_self(&sky.le(threshold), &logit.full_like(SKY_DISPARITY_LOGIT)),
         None => logit.shallow_clone(),
     }
+}
+
+/// The depth a surface beyond the range is published at when a sky head decides what is
+/// +inf: just under `far_depth` (metres), so it stays a return within range.
+pub fn range_cap_depth(far_depth: f64) -> f64 {
+    far_depth * (1.0 - 1e-3)
+}
+
+/// The disparity logit of `depth` (metres): the inverse of [`logit_to_depth`].
+pub fn depth_to_logit(depth: f64, min_depth: f64, max_depth: f64) -> f64 {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    let s = ((1.0 / depth - min_disp) / (max_disp - min_disp)).clamp(1e-12, 1.0 - 1e-12);
+    (s / (1.0 - s)).ln()
 }
 
 /// Channels of the image that [`DepthDecoder`]'s last stage sees with `image_skip`.
@@ -263,7 +288,24 @@ impl DepthDecoder {
             motion_hint,
             sky: sky.map(|_| SkyHead::new(p / SKY_HEAD_PATH, dec[0], sky_residual)),
             sky_threshold: sky.unwrap_or(0.0),
+            surface_cap_logit: f64::NEG_INFINITY,
         }
+    }
+
+    /// The same decoder publishing every pixel its sky head calls a surface within the
+    /// range, `far_depth` metres ([`range_cap_depth`]; the disparity mapping's `min_depth`
+    /// and `max_depth`): the head alone decides what is +inf. Without it a surface the depth
+    /// places a little beyond the range (a facade at 70 m put at 85 m) is +inf as well,
+    /// which is most of the surfaces published +inf (models/EXPERIMENTS.md: "The head alone
+    /// decides +inf"). No effect without a sky head.
+    pub fn with_range_cap(mut self, min_depth: f64, max_depth: f64, far_depth: f64) -> Self {
+        self.surface_cap_logit = depth_to_logit(range_cap_depth(far_depth), min_depth, max_depth);
+        self
+    }
+
+    /// The lowest disparity logit a surface is published at ([`DepthDecoder::with_range_cap`]).
+    pub fn surface_cap_logit(&self) -> f64 {
+        self.surface_cap_logit
     }
 
     /// The same decoder with `blocks` residual blocks after each stage's fuse conv
@@ -467,7 +509,8 @@ impl Oracle {
                 p / "depth_decoder",
                 &cfg.decoder_channels,
                 cfg.decoder_blocks,
-            ),
+            )
+            .with_range_cap(cfg.min_depth, cfg.max_depth, cfg.far_depth),
         }
     }
 
@@ -906,12 +949,19 @@ pub struct DeFNetOutput {
     pub sky: Option<Tensor>,
     /// The sky logit above which the published depth is +inf.
     pub sky_threshold: f64,
+    /// The lowest disparity logit a surface is published at ([`DepthDecoder::with_range_cap`]).
+    pub surface_cap_logit: f64,
 }
 
 impl DeFNetOutput {
     /// The published disparity logit: [`sky_to_far`] of the fused one.
     pub fn published_logit(&self) -> Tensor {
-        sky_to_far(&self.logit, self.sky.as_ref(), self.sky_threshold)
+        sky_to_far(
+            &self.logit,
+            self.sky.as_ref(),
+            self.sky_threshold,
+            self.surface_cap_logit,
+        )
     }
 
     /// The published disparity logit averaged over the mirror: `mirrored` is the same
@@ -922,6 +972,7 @@ impl DeFNetOutput {
             &mirror_average(&self.logit, &mirrored.logit),
             mirror_average_sky(self.sky.as_ref(), mirrored.sky.as_ref()).as_ref(),
             self.sky_threshold,
+            self.surface_cap_logit,
         )
     }
 }
@@ -962,7 +1013,8 @@ impl DeFNet {
                 p / "depth_decoder",
                 &cfg.decoder_channels,
                 cfg.decoder_blocks,
-            ),
+            )
+            .with_range_cap(cfg.min_depth, cfg.max_depth, cfg.far_depth),
             flow_decoder: FlowDecoder::new(
                 p / "flow_decoder",
                 &cfg.flow_channels,
@@ -1027,6 +1079,7 @@ impl DeFNet {
                 features: feats,
                 sky,
                 sky_threshold: self.depth_decoder.sky_threshold(),
+                surface_cap_logit: self.depth_decoder.surface_cap_logit(),
             };
         }
         let flow_feats = self.flow_forecaster.forward(flow);
@@ -1043,6 +1096,7 @@ impl DeFNet {
             features: feats,
             sky,
             sky_threshold: self.depth_decoder.sky_threshold(),
+            surface_cap_logit: self.depth_decoder.surface_cap_logit(),
         }
     }
 }
@@ -1057,7 +1111,7 @@ mod tests {
         let cfg = ModelConfig::tiny(0);
         let logit = Tensor::from_slice(&[1.5f32, -2.0, 0.3]);
         let sky = Tensor::from_slice(&[0.7f32, -0.1, 0.0]);
-        let published = sky_to_far(&logit, Some(&sky), 0.0);
+        let published = sky_to_far(&logit, Some(&sky), 0.0, f64::NEG_INFINITY);
         let depth = far_to_infinity(
             &logit_to_depth(&published, cfg.min_depth, cfg.max_depth),
             cfg.far_depth,
@@ -1067,10 +1121,50 @@ mod tests {
         assert!(d(&depth, 0).is_infinite());
         assert_eq!(d(&depth, 1), d(&raw, 1));
         assert_eq!(d(&depth, 2), d(&raw, 2));
-        assert_eq!(sky_to_far(&logit, None, 0.0).double_value(&[0]), 1.5);
+        assert_eq!(sky_to_far(&logit, None, 0.0, 0.0).double_value(&[0]), 1.5);
         // A higher threshold keeps the surface.
-        let kept = sky_to_far(&logit, Some(&sky), 1.0);
+        let kept = sky_to_far(&logit, Some(&sky), 1.0, f64::NEG_INFINITY);
         assert_eq!(kept.double_value(&[0]), 1.5);
+    }
+
+    #[test]
+    fn with_a_sky_head_a_surface_beyond_the_range_is_published_just_inside_it() {
+        let cfg = ModelConfig::tiny(0);
+        let to_logit = |d: f64| depth_to_logit(d, cfg.min_depth, cfg.max_depth);
+        // The logit mapping inverts logit_to_depth.
+        for d in [0.5, 12.0, 79.0] {
+            let back = logit_to_depth(&Tensor::from(to_logit(d)), cfg.min_depth, cfg.max_depth);
+            assert!((back.double_value(&[]) / d - 1.0).abs() < 1e-9, "{d}");
+        }
+        // Surfaces at 90 m and 20 m, and sky; the head calls the first two surfaces.
+        let logit = Tensor::from_slice(&[to_logit(90.0), to_logit(20.0), to_logit(90.0)]);
+        let sky = Tensor::from_slice(&[-1.0, -1.0, 1.0]);
+        let cap = to_logit(range_cap_depth(cfg.far_depth));
+        let publish = |sky: Option<&Tensor>| {
+            let p = sky_to_far(&logit, sky, 0.0, cap);
+            let depth = far_to_infinity(
+                &logit_to_depth(&p, cfg.min_depth, cfg.max_depth),
+                cfg.far_depth,
+            );
+            Vec::<f64>::try_from(depth).expect("a vector")
+        };
+        let d = publish(Some(&sky));
+        assert!(d[0] < cfg.far_depth && d[0] > 0.99 * cfg.far_depth, "{d:?}");
+        assert!((d[1] - 20.0).abs() < 1e-6, "{d:?}");
+        assert!(d[2].is_infinite(), "{d:?}");
+        // Without a head the depth alone decides: 90 m is beyond the range, +inf.
+        let d = publish(None);
+        assert!(d[0].is_infinite() && d[2].is_infinite() && (d[1] - 20.0).abs() < 1e-6);
+        // The decoders of both networks carry the cap of their configuration.
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let headed = ModelConfig {
+            sky_head: true,
+            ..cfg.clone()
+        };
+        let oracle = Oracle::new(&(vs.root() / "oracle"), &headed);
+        assert!((oracle.decoder.surface_cap_logit() - cap).abs() < 1e-12);
+        let net = DeFNet::new(&(vs.root() / "defnet"), &headed, true);
+        assert!((net.depth_decoder.surface_cap_logit() - cap).abs() < 1e-12);
     }
 
     /// A forecaster of `cfg` and one of `grown` (`cfg` with an input added) holding the
