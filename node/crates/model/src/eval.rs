@@ -7,8 +7,8 @@ use super::data::{
     dataset_bags, load_sequence, load_sequence_with, relative_pose, window, DepthLabels, Sequence,
 };
 use super::nets::{
-    far_to_infinity_slice, logit_to_depth, mirror_average, mirror_average_sky, normalise,
-    sky_to_far, DeFNet, Oracle,
+    logit_to_depth, mirror_average, mirror_average_sky, normalise, sky_to_far, DeFNet, Oracle,
+    RangeCut,
 };
 use super::preprocess::rescale_intrinsics;
 use super::scale::camera_height_scale;
@@ -142,15 +142,16 @@ pub fn median_scaled(gt: &[f32], pred: &[f32]) -> Vec<f32> {
 }
 
 /// `pred` (at the ground truth's size) scaled so its fitted ground plane lies
-/// `camera_height` below the camera; unchanged when no ground plane is found.
-fn camera_height_scaled(seq: &Sequence, pred: &[f32], camera_height: f64) -> Vec<f32> {
+/// `camera_height` below the camera, and the factor; unchanged (1) when no ground plane is
+/// found.
+fn camera_height_scaled(seq: &Sequence, pred: &[f32], camera_height: f64) -> (Vec<f32>, f64) {
     let Some(intr) = source_intrinsics(seq) else {
-        return pred.to_vec();
+        return (pred.to_vec(), 1.0);
     };
     let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
     match camera_height_scale(pred, w, h, intr, camera_height) {
-        Some(f) => pred.iter().map(|p| p * f as f32).collect(),
-        None => pred.to_vec(),
+        Some(f) => (pred.iter().map(|p| p * f as f32).collect(), f),
+        None => (pred.to_vec(), 1.0),
     }
 }
 
@@ -895,6 +896,7 @@ pub fn evaluate(
             n.name
         );
     }
+    let oracle_sky_head = oracle.decoder.has_sky_head();
     let bags = dataset_bags(data, split)?;
     anyhow::ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
     let mut means: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
@@ -985,12 +987,17 @@ pub fn evaluate(
                         .or_default()
                         .add(m);
                 }
-                let mut metric = if learned {
+                let (mut metric, scale) = if learned {
                     camera_height_scaled(&seq, &pred, camera_height)
                 } else {
-                    pred
+                    (pred, 1.0)
                 };
-                far_to_infinity_slice(&mut metric, cfg.far_depth);
+                RangeCut {
+                    far: cfg.far_depth,
+                    scale,
+                    sky_head: oracle_sky_head,
+                }
+                .apply_slice(&mut metric);
                 if let Some(m) = Metrics::of(gt, &metric) {
                     local
                         .entry(("metric".into(), "k0".into(), "oracle".into()))
@@ -1073,6 +1080,8 @@ pub fn evaluate(
                             ));
                         }
                     }
+                    // Which forecasts a sky head decided (copy-last and CV warp: the Oracle's).
+                    let mut sky_headed: BTreeMap<String, bool> = BTreeMap::new();
                     let idx = window(&cfg, t);
                     // The window's ego-motion, once for the forecasters that read it (and
                     // mirrored with the drive for the mirrored pass).
@@ -1134,6 +1143,7 @@ pub fn evaluate(
                         } else {
                             net.name.replace(&format!("_k{k}"), "")
                         };
+                        sky_headed.insert(label.clone(), net.net.depth_decoder.has_sky_head());
                         preds.push((label, to_gt_size(&depth, seq.source_size)));
                     }
                     if let Some(dir) = viz.filter(|_| t % 15 == 0) {
@@ -1146,14 +1156,19 @@ pub fn evaluate(
                                 .or_default()
                                 .add(m);
                         }
-                        let mut metric = if learned && !method.starts_with("ref_") {
+                        let (mut metric, scale) = if learned && !method.starts_with("ref_") {
                             camera_height_scaled(&seq, pred, camera_height)
                         } else {
-                            pred.clone()
+                            (pred.clone(), 1.0)
                         };
                         // As published: beyond the range, +inf (the references are exact).
                         if !method.starts_with("ref_") {
-                            far_to_infinity_slice(&mut metric, cfg.far_depth);
+                            RangeCut {
+                                far: cfg.far_depth,
+                                scale,
+                                sky_head: *sky_headed.get(method).unwrap_or(&oracle_sky_head),
+                            }
+                            .apply_slice(&mut metric);
                         }
                         if let Some(m) = Metrics::of(gt, &metric) {
                             local
@@ -1622,7 +1637,7 @@ mod tests {
     #[test]
     fn beyond_range_is_published_as_infinity_and_scored_as_the_cap() {
         let mut d = vec![5.0f32, 79.9, 80.0, 95.0];
-        far_to_infinity_slice(&mut d, 80.0);
+        crate::nets::far_to_infinity_slice(&mut d, 80.0);
         assert_eq!(d, vec![5.0, 79.9, f32::INFINITY, f32::INFINITY]);
         let t = crate::nets::far_to_infinity(&Tensor::from_slice(&[5.0f32, 80.0]), 80.0);
         assert_eq!(Vec::<f32>::try_from(&t).unwrap(), vec![5.0, f32::INFINITY]);

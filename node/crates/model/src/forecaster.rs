@@ -40,8 +40,12 @@ impl Precision {
 pub struct Forecast {
     /// Horizon in frames.
     pub k: usize,
-    /// Depth in metres along the optical axis, H x W at model resolution (f32, CPU).
+    /// Depth in metres along the optical axis, H x W at model resolution (f32, CPU); the
+    /// network's units for learned-pose weights. Not yet cut to the range
+    /// ([`crate::nets::RangeCut`]).
     pub depth: Tensor,
+    /// Whether a sky head decided which pixels are sky (at the disparity's far end).
+    pub sky_head: bool,
 }
 
 struct Head {
@@ -257,6 +261,7 @@ impl Forecaster {
                 Some(Forecast {
                     k: self.heads[i].k,
                     depth: depth.squeeze_dim(0).squeeze_dim(0).to_device(Device::Cpu),
+                    sky_head: self.heads[i].net.depth_decoder.has_sky_head(),
                 })
             })
             .collect()

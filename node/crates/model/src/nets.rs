@@ -430,16 +430,71 @@ pub fn logit_to_depth(logit: &Tensor, min_depth: f64, max_depth: f64) -> Tensor 
 }
 
 /// Metric depth with every value at or beyond `far` (metres) set to +inf, REP 118's "no
-/// return within range": what the node publishes and what evaluation scores.
+/// return within range": what the node publishes and what evaluation scores for a network
+/// without a sky head ([`RangeCut`] for one with).
 pub fn far_to_infinity(depth: &Tensor, far: f64) -> Tensor {
-    depth.where_self(&depth.lt(far), &depth.full_like(f64::INFINITY))
+    RangeCut::metric(far).apply(depth)
 }
 
 /// [`far_to_infinity`] on a buffer.
 pub fn far_to_infinity_slice(depth: &mut [f32], far: f64) {
-    for d in depth.iter_mut() {
-        if *d as f64 >= far {
-            *d = f32::INFINITY;
+    RangeCut::metric(far).apply_slice(depth)
+}
+
+/// How a network's depth, once in metres, is cut to REP 118's range before it is published
+/// and scored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RangeCut {
+    /// Metres: a depth at or beyond it is no return within range (+inf).
+    pub far: f64,
+    /// The factor that took the network's depth to metres: 1 for metric networks, the
+    /// camera-height scale for learned-pose ones.
+    pub scale: f64,
+    /// Whether a sky head decided which pixels are sky (published at the disparity's far
+    /// end, at or beyond `far` in the network's own units). Those stay +inf whatever the
+    /// scale: a scale under 1 (a camera mounted lower than the network's depth implies)
+    /// would otherwise bring the sky within the range, a wall where there is nothing.
+    pub sky_head: bool,
+}
+
+impl RangeCut {
+    /// A metric network without a sky head: at or beyond `far`, +inf.
+    pub fn metric(far: f64) -> Self {
+        RangeCut {
+            far,
+            scale: 1.0,
+            sky_head: false,
+        }
+    }
+
+    /// Metres from which a depth is +inf: `far`; with a sky head also `far` in the
+    /// network's own units, where the head's sky lies.
+    fn infinite_from(&self) -> f64 {
+        if self.sky_head {
+            self.far * self.scale.min(1.0)
+        } else {
+            self.far
+        }
+    }
+
+    /// The published depth of one value `d` (metres); NaN (unknown) stays NaN.
+    pub fn cut(&self, d: f64) -> f64 {
+        if d >= self.infinite_from() {
+            f64::INFINITY
+        } else {
+            d
+        }
+    }
+
+    /// [`Self::cut`] of every value of `depth`.
+    pub fn apply(&self, depth: &Tensor) -> Tensor {
+        depth.masked_fill(&depth.ge(self.infinite_from()), f64::INFINITY)
+    }
+
+    /// [`Self::cut`] of every value of a buffer.
+    pub fn apply_slice(&self, depth: &mut [f32]) {
+        for d in depth.iter_mut() {
+            *d = self.cut(f64::from(*d)) as f32;
         }
     }
 }
@@ -1125,6 +1180,47 @@ mod tests {
         // A higher threshold keeps the surface.
         let kept = sky_to_far(&logit, Some(&sky), 1.0, f64::NEG_INFINITY);
         assert_eq!(kept.double_value(&[0]), 1.5);
+    }
+
+    #[test]
+    fn with_a_sky_head_the_sky_stays_infinite_whatever_the_scale() {
+        let cap = range_cap_depth(80.0);
+        // A headed network's own units: surfaces at 60 m and at the cap, sky at the far end.
+        let own = [60.0f32, cap as f32, 100.0, f32::NAN];
+        let publish = |scale: f64, sky_head: bool| {
+            let cut = RangeCut {
+                far: 80.0,
+                scale,
+                sky_head,
+            };
+            let scaled: Vec<f32> = own.iter().map(|d| d * scale as f32).collect();
+            let mut slice = scaled.clone();
+            cut.apply_slice(&mut slice);
+            let tensor =
+                Vec::<f32>::try_from(cut.apply(&Tensor::from_slice(&scaled))).expect("a vector");
+            for (a, b) in slice.iter().zip(&tensor) {
+                assert!(a == b || (a.is_nan() && b.is_nan()), "{slice:?} {tensor:?}");
+            }
+            slice
+        };
+        let close = |a: f32, b: f64| (f64::from(a) - b).abs() < 1e-3;
+        // Scaled down to half, the sky lands at 50 m: still +inf; the surfaces as scaled.
+        let d = publish(0.5, true);
+        assert!(close(d[0], 30.0) && close(d[1], cap / 2.0), "{d:?}");
+        assert!(d[2].is_infinite() && d[3].is_nan(), "{d:?}");
+        // Without a head the depth in metres alone decides: the same sky is a surface.
+        let d = publish(0.5, false);
+        assert!(close(d[2], 50.0), "{d:?}");
+        // Scaled up, what lands beyond the range in metres is +inf, with or without a head.
+        for headed in [true, false] {
+            let d = publish(1.5, headed);
+            assert!(d[0].is_infinite() && d[1].is_infinite() && d[2].is_infinite());
+        }
+        let d = publish(1.2, true);
+        assert!(close(d[0], 72.0) && d[1].is_infinite(), "{d:?}");
+        let mut m = [79.0f32, 80.0];
+        far_to_infinity_slice(&mut m, 80.0);
+        assert_eq!(m, [79.0, f32::INFINITY]);
     }
 
     #[test]

@@ -139,12 +139,16 @@ impl Backend {
                     .view([h as i64, w as i64]);
             }
             let mut depth = depth.contiguous();
+            let mut scale = 1.0;
             if let Scaling::CameraHeight(metres) = self.scaling {
                 let n = w as usize * h as usize;
                 let mut v = vec![0f32; n];
                 depth.copy_data(&mut v, n);
                 match camera_height_scale(&v, w as usize, h as usize, intrinsics, metres) {
-                    Some(s) => depth *= s,
+                    Some(s) => {
+                        depth *= s;
+                        scale = s;
+                    }
                     None => {
                         dropped.push((
                             Reason::NoGroundPlane,
@@ -158,9 +162,15 @@ impl Backend {
                 }
             }
             // Beyond the range the depth net resolves: +inf (sky, far facades), in metres,
-            // so after any rescaling; relative depth has no metric range to cut.
+            // so after any rescaling, and the sky head's sky whatever the scale. Relative
+            // depth has no metric range to cut.
             if self.scaling != Scaling::Relative {
-                depth = defnet_model::nets::far_to_infinity(&depth, far_depth);
+                let cut = defnet_model::nets::RangeCut {
+                    far: far_depth,
+                    scale,
+                    sky_head: f.sky_head,
+                };
+                depth = cut.apply(&depth);
             }
             let seq = self.sequence.entry(f.k).or_default();
             *seq += 1;
