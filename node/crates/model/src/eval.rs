@@ -155,6 +155,38 @@ fn camera_height_scaled(seq: &Sequence, pred: &[f32], camera_height: f64) -> (Ve
     }
 }
 
+/// `pred` (at the ground truth's size) as published in metres: camera-height scaled for
+/// learned-pose models, then cut to the range ([`RangeCut`]).
+fn as_published(
+    seq: &Sequence,
+    pred: &[f32],
+    camera_height: Option<f64>,
+    far: f64,
+    sky_head: bool,
+) -> Vec<f32> {
+    let (mut metric, scale) = match camera_height {
+        Some(h) => camera_height_scaled(seq, pred, h),
+        None => (pred.to_vec(), 1.0),
+    };
+    RangeCut {
+        far,
+        scale,
+        sky_head,
+    }
+    .apply_slice(&mut metric);
+    metric
+}
+
+/// A forecaster's row label at horizon `k`: `defnet` for the shipped name, else its name
+/// without the horizon.
+fn method_label(name: &str, k: usize) -> String {
+    if name == crate::weights::forecaster_name(k) {
+        "defnet".to_string()
+    } else {
+        name.replace(&format!("_k{k}"), "")
+    }
+}
+
 /// Upsamples a model-resolution depth (1 x 1 x h x w) to the ground truth's size.
 pub fn to_gt_size(depth: &Tensor, size: (u32, u32)) -> Vec<f32> {
     let d = depth
@@ -350,9 +382,8 @@ pub struct Evaluation {
     pub table: Table,
     /// Per-scene AbsRel, for means and intervals over scenes.
     pub scenes: SceneTable,
-    /// The planner's view per (horizon, method), metric scale.
-    pub planner: BTreeMap<(String, String), PlannerView>,
-    /// The same per scene (bag name), for intervals over scenes.
+    /// The planner's view per (horizon, method) and scene (bag name), metric scale
+    /// ([`Evaluation::planner`] pools the scenes).
     pub planner_scenes: BTreeMap<(String, String), BTreeMap<String, PlannerView>>,
     /// Forecast images evaluated.
     pub images: usize,
@@ -367,13 +398,25 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
+    /// The planner's view per (horizon, method) over every scene.
+    pub fn planner(&self) -> BTreeMap<(String, String), PlannerView> {
+        self.planner_scenes
+            .iter()
+            .map(|(key, scenes)| {
+                let mut all = PlannerView::default();
+                scenes.values().for_each(|p| all.merge(p));
+                (key.clone(), all)
+            })
+            .collect()
+    }
+
     /// Every table as markdown: the metrics, the per-scene spread, the planner's view and
     /// where the AbsRel comes from.
     pub fn markdown(&self) -> String {
         [
             markdown(&self.table),
             scene_markdown(&self.scenes),
-            planner_markdown(&self.planner, &self.corridor),
+            planner_markdown(&self.planner(), &self.corridor),
             planner_scene_markdown(&self.planner_scenes),
             breakdown_markdown(&self.breakdown),
         ]
@@ -387,9 +430,9 @@ impl Evaluation {
             .iter()
             .map(|((s, k, m), v)| (format!("{s}/{k}/{m}"), v))
             .collect();
-        let planner: BTreeMap<String, &PlannerView> = self
-            .planner
-            .iter()
+        let planner: BTreeMap<String, PlannerView> = self
+            .planner()
+            .into_iter()
             .map(|((k, m), p)| (format!("{k}/{m}"), p))
             .collect();
         serde_json::json!({
@@ -897,6 +940,17 @@ pub fn evaluate(
         );
     }
     let oracle_sky_head = oracle.decoder.has_sky_head();
+    // Whether a sky head decided each forecaster's row, by (horizon, label).
+    let sky_head_of: BTreeMap<(usize, String), bool> = nets
+        .iter()
+        .map(|n| {
+            (
+                (n.k, method_label(&n.name, n.k)),
+                n.net.depth_decoder.has_sky_head(),
+            )
+        })
+        .collect();
+    let metric_height = learned.then_some(camera_height);
     let bags = dataset_bags(data, split)?;
     anyhow::ensure!(!bags.is_empty(), "no {split} bags in {}", data.display());
     let mut means: BTreeMap<(String, String, String), Mean> = BTreeMap::new();
@@ -987,17 +1041,8 @@ pub fn evaluate(
                         .or_default()
                         .add(m);
                 }
-                let (mut metric, scale) = if learned {
-                    camera_height_scaled(&seq, &pred, camera_height)
-                } else {
-                    (pred, 1.0)
-                };
-                RangeCut {
-                    far: cfg.far_depth,
-                    scale,
-                    sky_head: oracle_sky_head,
-                }
-                .apply_slice(&mut metric);
+                let metric =
+                    as_published(&seq, &pred, metric_height, cfg.far_depth, oracle_sky_head);
                 if let Some(m) = Metrics::of(gt, &metric) {
                     local
                         .entry(("metric".into(), "k0".into(), "oracle".into()))
@@ -1080,8 +1125,6 @@ pub fn evaluate(
                             ));
                         }
                     }
-                    // Which forecasts a sky head decided (copy-last and CV warp: the Oracle's).
-                    let mut sky_headed: BTreeMap<String, bool> = BTreeMap::new();
                     let idx = window(&cfg, t);
                     // The window's ego-motion, once for the forecasters that read it (and
                     // mirrored with the drive for the mirrored pass).
@@ -1138,13 +1181,10 @@ pub fn evaluate(
                             out.published_logit()
                         };
                         let depth = logit_to_depth(&published, cfg.min_depth, cfg.max_depth);
-                        let label = if net.name == crate::weights::forecaster_name(k) {
-                            "defnet".to_string()
-                        } else {
-                            net.name.replace(&format!("_k{k}"), "")
-                        };
-                        sky_headed.insert(label.clone(), net.net.depth_decoder.has_sky_head());
-                        preds.push((label, to_gt_size(&depth, seq.source_size)));
+                        preds.push((
+                            method_label(&net.name, k),
+                            to_gt_size(&depth, seq.source_size),
+                        ));
                     }
                     if let Some(dir) = viz.filter(|_| t % 15 == 0) {
                         write_strip(dir, &seq, t, k, gt, &preds)?;
@@ -1156,20 +1196,15 @@ pub fn evaluate(
                                 .or_default()
                                 .add(m);
                         }
-                        let (mut metric, scale) = if learned && !method.starts_with("ref_") {
-                            camera_height_scaled(&seq, pred, camera_height)
+                        // As published (the references are exact); copy-last and CV warp are
+                        // the Oracle's depth.
+                        let metric = if method.starts_with("ref_") {
+                            pred.clone()
                         } else {
-                            (pred.clone(), 1.0)
+                            let sky_head = sky_head_of.get(&(k, method.clone()));
+                            let sky_head = *sky_head.unwrap_or(&oracle_sky_head);
+                            as_published(&seq, pred, metric_height, cfg.far_depth, sky_head)
                         };
-                        // As published: beyond the range, +inf (the references are exact).
-                        if !method.starts_with("ref_") {
-                            RangeCut {
-                                far: cfg.far_depth,
-                                scale,
-                                sky_head: *sky_headed.get(method).unwrap_or(&oracle_sky_head),
-                            }
-                            .apply_slice(&mut metric);
-                        }
                         if let Some(m) = Metrics::of(gt, &metric) {
                             local
                                 .entry(("metric".into(), hk.clone(), method.clone()))
@@ -1220,14 +1255,6 @@ pub fn evaluate(
     Ok(Evaluation {
         table,
         scenes: per_scene,
-        planner: planner_scenes
-            .iter()
-            .map(|(key, scenes)| {
-                let mut all = PlannerView::default();
-                scenes.values().for_each(|p| all.merge(p));
-                (key.clone(), all)
-            })
-            .collect(),
         planner_scenes,
         images,
         breakdown,
