@@ -820,6 +820,62 @@ fn the_road_bound_adds_to_the_loss_and_leaves_the_photometric_term() {
 }
 
 #[test]
+fn self_distillation_pulls_the_oracle_towards_its_init_averaged_over_the_mirror() {
+    let dir = tempfile::tempdir().unwrap();
+    let (full, _) = drive_with_and_without_tf(dir.path(), 8);
+    let odometry = ["--pose-source", "odometry"];
+    let base = dir.path().join("base");
+    let (ok, err) = train_oracle(&full, &base, &[&odometry[..], &["--steps", "2"]].concat());
+    assert!(ok, "{err}");
+    let init = base.join("oracle.safetensors");
+    let from_init = [
+        &odometry[..],
+        &[
+            "--steps",
+            "1",
+            "--seed",
+            "4",
+            "--init",
+            init.to_str().unwrap(),
+        ],
+    ]
+    .concat();
+    // The same seed draws the same first batch: the photometric term is equal, and the
+    // loss is higher by the distance to the mirror average (a trained network is not
+    // mirror-symmetric, so it is not zero at the start).
+    let plain = dir.path().join("plain");
+    let (ok, err) = train_oracle(&full, &plain, &from_init);
+    assert!(ok, "{err}");
+    let distilled = dir.path().join("distilled");
+    let (ok, err) = train_oracle(
+        &full,
+        &distilled,
+        &[&from_init[..], &["--self-distill", "1"]].concat(),
+    );
+    assert!(ok, "{err}");
+    assert_eq!(oracle_json(&distilled)["options"]["self_distill"], 1.0);
+    let ((lp, pp), (ld, pd)) = (first_step(&plain), first_step(&distilled));
+    assert!(
+        (pp - pd).abs() <= 1e-9 * pp,
+        "photometric {pp} against {pd}"
+    );
+    assert!(
+        ld > lp + 1e-6,
+        "loss without {lp}, with self-distillation {ld}"
+    );
+    // Without an init there is no teacher: a clear error, not a silent no-op.
+    let (ok, err) = train_oracle(
+        &full,
+        &dir.path().join("no_init"),
+        &[&odometry[..], &["--steps", "1", "--self-distill", "1"]].concat(),
+    );
+    assert!(
+        !ok && err.contains("self_distill") && err.contains("--init"),
+        "{err}"
+    );
+}
+
+#[test]
 fn the_sky_head_trains_alone_on_self_supervised_labels_and_leaves_the_depth() {
     let dir = tempfile::tempdir().unwrap();
     let (full, bag) = drive_with_and_without_tf(dir.path(), 7);

@@ -32,7 +32,7 @@ enum Command {
     /// Generate synthetic drives with exact depth, flow and poses as rosbag2 bags.
     Synth(SynthArgs),
     /// Train the Oracle and DeFNet (self-supervised, odometry poses from /tf).
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Evaluate forecasts on the test split: the paper's metrics against the baselines.
     Eval(EvalArgs),
     /// Inspect a weight set, and set the sky thresholds chosen with `eval --sky-threshold`.
@@ -666,6 +666,11 @@ struct TrainArgs {
     /// mirror image), as `eval --mirror-tta` scores it.
     #[arg(long)]
     distill_mirror: bool,
+    /// Oracle stage: weight of self-distillation, L1 between the Oracle's disparity logit
+    /// and that of its `--init` (frozen) averaged over the mirror, as `eval --mirror-tta`
+    /// scores it (0 turns it off; needs `--init`).
+    #[arg(long, default_value_t = 0.0)]
+    self_distill: f64,
     /// Forecast stage: the forecasters also read the ego-motion over their window (the
     /// odometry's relative poses, as the node gets them from /tf); needs odometry poses.
     #[arg(long)]
@@ -694,8 +699,10 @@ struct TrainArgs {
     /// intrinsics reflected to match): flip augmentation.
     #[arg(long)]
     mirror: bool,
-    /// Oracle stage: residual blocks after each depth-decoder stage, each starting as the
-    /// identity (so `--init` from an Oracle without them starts as that Oracle).
+    /// Residual blocks after each depth-decoder stage, each starting as the identity (so
+    /// `--init` from a network without them starts as that network). Forecast stage: blocks
+    /// beyond the Oracle's grow the forecaster's decoder alone; a forecaster keeps those of
+    /// its `--init`.
     #[arg(long, default_value_t = 0)]
     decoder_blocks: usize,
     /// Odometry poses: weight of the prior that pushes beyond `far_depth` the pixels above
@@ -773,6 +780,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.mask_out_of_view = args.mask_out_of_view;
         o.mirror = args.mirror;
         o.decoder_blocks = args.decoder_blocks;
+        o.self_distill = args.self_distill;
         o.sky_prior = args.sky_prior;
         o.road_bound = args.road_bound;
         o.camera_height_m = args.camera_height;
@@ -1063,7 +1071,7 @@ fn main() -> Result<()> {
             tracing::info!(png = %out.display(), "contact sheet written");
         }
         Command::Synth(args) => synth(args)?,
-        Command::Train(args) => train(args)?,
+        Command::Train(args) => train(*args)?,
         Command::Eval(args) => eval(args)?,
         Command::Weights { command } => weights(command)?,
         Command::Node(args) => node(args)?,

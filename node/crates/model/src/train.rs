@@ -133,8 +133,9 @@ pub struct TrainOptions {
     /// start is that Oracle exactly.
     #[serde(default)]
     pub decoder_image_skip: bool,
-    /// Oracle stage: residual blocks after each depth-decoder stage
-    /// ([`ModelConfig::decoder_blocks`]); the forecasters inherit them from their Oracle.
+    /// Residual blocks after each depth-decoder stage ([`ModelConfig::decoder_blocks`]).
+    /// The forecasters inherit their Oracle's; in the forecast stage more grow the
+    /// forecaster's decoder alone (each starts as the identity, so the start is unchanged).
     #[serde(default)]
     pub decoder_blocks: usize,
     /// Oracle stage: the depth decoder also reads the motion hint, what the previous frame's
@@ -189,6 +190,12 @@ pub struct TrainOptions {
     /// depth that `--mirror-tta` measures. Files from before it: the single pass.
     #[serde(default)]
     pub distill_mirror: bool,
+    /// Oracle stage: weight of a self-distillation term, L1 between the Oracle's disparity
+    /// logit and that of its `init` (frozen) averaged over the mirror, the better depth that
+    /// `--mirror-tta` measures, so that one pass learns what two give; 0 turns it off.
+    /// Files from before it: off.
+    #[serde(default)]
+    pub self_distill: f64,
     /// Forecast stage: the forecaster also reads the odometry's ego-motion over its window
     /// ([`ModelConfig::ego_motion`]); needs odometry poses. Files from before it: off.
     #[serde(default)]
@@ -399,6 +406,7 @@ impl TrainOptions {
                 0.0
             },
             distill_mirror: false,
+            self_distill: 0.0,
             ego_motion: false,
             flow_to_rgb: false,
             flow_source: FlowSource::Topic,
@@ -985,29 +993,33 @@ fn load_initial(vs: &nn::VarStore, init: &Path, what: &str, strict: bool) -> Res
     Ok(())
 }
 
-/// The inputs a forecaster reads beside its window ([`ModelConfig::ego_motion`],
-/// [`ModelConfig::flow_to_rgb`]).
+/// The layers a forecaster grows beside its Oracle's: the inputs it reads beside its window
+/// ([`ModelConfig::ego_motion`], [`ModelConfig::flow_to_rgb`]) and its depth decoder's
+/// residual blocks ([`ModelConfig::decoder_blocks`], at least the Oracle's).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ForecasterInputs {
+pub struct ForecasterLayers {
     pub ego_motion: bool,
     pub flow_to_rgb: bool,
+    pub decoder_blocks: usize,
 }
 
-/// The inputs a forecast run builds: those `opt` asks for and those of the weights it starts
+/// The layers a forecast run builds: those `opt` asks for and those of the weights it starts
 /// from, so that a run given fewer options than the ones that built its weights keeps their
 /// layers instead of dropping them. A `--resume` continues its checkpoint (`checkpoint`,
-/// when it exists) and cannot grow an input (`--init` from it does); otherwise `opt.init`'s
-/// inputs are kept and the options' are added (zero-initialised, so the run starts as the
+/// when it exists) and cannot grow a layer (`--init` from it does); otherwise `opt.init`'s
+/// layers are kept and the options' are added (zero-initialised, so the run starts as the
 /// init). An init without its JSON keeps only the options' (its extra tensors are then
-/// reported by [`load_initial`]).
-pub fn forecaster_inputs(opt: &TrainOptions, checkpoint: &Path) -> Result<ForecasterInputs> {
-    let asked = ForecasterInputs {
+/// reported by [`load_initial`]). The Oracle's decoder blocks are added by the caller.
+pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<ForecasterLayers> {
+    let asked = ForecasterLayers {
         ego_motion: opt.ego_motion,
         flow_to_rgb: opt.flow_to_rgb,
+        decoder_blocks: opt.decoder_blocks,
     };
-    let of = |c: &Checkpoint| ForecasterInputs {
+    let of = |c: &Checkpoint| ForecasterLayers {
         ego_motion: c.config.ego_motion,
         flow_to_rgb: c.config.flow_to_rgb,
+        decoder_blocks: c.config.decoder_blocks,
     };
     if opt.resume && checkpoint.exists() {
         let had = of(&load_checkpoint(checkpoint)?);
@@ -1022,6 +1034,14 @@ pub fn forecaster_inputs(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
                 checkpoint.display()
             );
         }
+        anyhow::ensure!(
+            asked.decoder_blocks <= had.decoder_blocks,
+            "{}: resuming a forecaster with {} decoder blocks; a resume cannot grow them to {} \
+             (start a new run from it with --init instead)",
+            checkpoint.display(),
+            had.decoder_blocks,
+            asked.decoder_blocks
+        );
         return Ok(had);
     }
     let Some(init) = &opt.init else {
@@ -1035,14 +1055,15 @@ pub fn forecaster_inputs(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
             return Ok(asked);
         }
     };
-    let inputs = ForecasterInputs {
+    let layers = ForecasterLayers {
         ego_motion: asked.ego_motion || had.ego_motion,
         flow_to_rgb: asked.flow_to_rgb || had.flow_to_rgb,
+        decoder_blocks: asked.decoder_blocks.max(had.decoder_blocks),
     };
-    if inputs != asked {
-        tracing::info!(?inputs, init = %init.display(), "forecaster inputs taken from the initial weights");
+    if layers != asked {
+        tracing::info!(?layers, init = %init.display(), "forecaster layers taken from the initial weights");
     }
-    Ok(inputs)
+    Ok(layers)
 }
 
 /// Loads an Oracle (weights + config) onto `device`, frozen: a path `NAME.safetensors` (config
@@ -1125,8 +1146,10 @@ pub fn train(
             let (vs, o, mut cfg) = load_oracle_on(oracle, device)?;
             cfg.horizon = *k;
             cfg.sky_residual = opt.sky_residual;
-            let inputs = forecaster_inputs(opt, &weights_path)?;
-            (cfg.ego_motion, cfg.flow_to_rgb) = (inputs.ego_motion, inputs.flow_to_rgb);
+            let layers = forecaster_layers(opt, &weights_path)?;
+            (cfg.ego_motion, cfg.flow_to_rgb) = (layers.ego_motion, layers.flow_to_rgb);
+            // Blocks beyond the Oracle's start as the identity: the warm start is unchanged.
+            cfg.decoder_blocks = cfg.decoder_blocks.max(layers.decoder_blocks);
             (vs, o, cfg)
         }
     };
@@ -1183,6 +1206,28 @@ pub fn train(
     if let (Stage::Oracle, Some(init)) = (&opt.stage, &opt.init) {
         load_initial(&oracle_vs, init, "this preset's Oracle", opt.sky_head_only)?;
     }
+    anyhow::ensure!(
+        opt.self_distill == 0.0
+            || (opt.self_distill > 0.0
+                && opt.stage == Stage::Oracle
+                && opt.init.is_some()
+                && !cfg.motion_hint),
+        "self_distill distils the Oracle's --init into it: it needs a positive weight, the \
+         Oracle stage, --init and no motion hint, got {}",
+        opt.self_distill
+    );
+    // The teacher: the initial Oracle, frozen (its own variables, so training leaves it).
+    let self_teacher = match (&opt.init, opt.self_distill > 0.0) {
+        (Some(init), true) => {
+            let mut vs = nn::VarStore::new(device);
+            let teacher = Oracle::new(&vs.root(), &cfg);
+            load_initial(&vs, init, "the self-distillation teacher", false)?;
+            vs.freeze();
+            teacher.encoder.set_train(false);
+            Some((vs, teacher))
+        }
+        _ => None,
+    };
     anyhow::ensure!(
         opt.flow_robust_px > 0.0,
         "flow_robust_px must be positive pixels, got {}",
@@ -1347,7 +1392,7 @@ pub fn train(
                 });
                 let (logit, sky) = oracle.forward_parts(&img, hint.as_ref());
                 let b: Vec<(usize, usize, [usize; 2])> = batch.clone();
-                view_synthesis_loss(
+                let (mut loss, terms) = view_synthesis_loss(
                     &seqs,
                     &b,
                     (&logit, sky.as_ref()),
@@ -1355,7 +1400,15 @@ pub fn train(
                     &cfg,
                     device,
                     pose_net.as_ref().map(|p| (p, pose_trains)),
-                )
+                );
+                if let Some((_, teacher)) = &self_teacher {
+                    let target = tch::no_grad(|| {
+                        let x = normalise(&img);
+                        distillation_teacher(teacher, &teacher.encoder.forward(&x), &x, true)
+                    });
+                    loss += (&logit - target).abs().mean(Kind::Float) * opt.self_distill;
+                }
+                (loss, terms)
             }
             Some(net) => {
                 let idx: Vec<Vec<usize>> = batch.iter().map(|(_, t, _)| window(&cfg, *t)).collect();
@@ -1723,18 +1776,19 @@ mod tests {
     }
 
     #[test]
-    fn a_forecast_run_keeps_the_inputs_of_the_weights_it_starts_from() {
+    fn a_forecast_run_keeps_the_layers_of_the_weights_it_starts_from() {
         let dir = tempfile::tempdir().expect("a temporary folder");
         let stage = Stage::Forecast {
             k: 5,
             oracle: dir.path().join("oracle.safetensors"),
         };
-        // A forecaster with the given inputs: `dir/NAME.json`, and an empty weight file.
-        let saved = |name: &str, ego_motion: bool, flow_to_rgb: bool| {
+        // A forecaster with the given layers: `dir/NAME.json`, and an empty weight file.
+        let saved_with = |name: &str, ego_motion: bool, flow_to_rgb: bool, decoder_blocks| {
             let c = Checkpoint {
                 config: ModelConfig {
                     ego_motion,
                     flow_to_rgb,
+                    decoder_blocks,
                     ..ModelConfig::tiny(5)
                 },
                 options: TrainOptions::new(stage.clone()),
@@ -1750,12 +1804,16 @@ mod tests {
             std::fs::write(&weights, b"").expect("writing");
             weights
         };
-        let inputs = |ego_motion, flow_to_rgb| ForecasterInputs {
+        let saved =
+            |name: &str, ego_motion, flow_to_rgb| saved_with(name, ego_motion, flow_to_rgb, 0);
+        let inputs = |ego_motion, flow_to_rgb| ForecasterLayers {
             ego_motion,
             flow_to_rgb,
+            decoder_blocks: 0,
         };
         let flow = saved("flow", false, true);
         let ego = saved("ego", true, false);
+        let blocks = saved_with("blocks", false, true, 2);
         let absent = dir.path().join("none.safetensors");
         let run = |init: Option<&PathBuf>, resume: bool, ego_motion: bool, flow_to_rgb: bool| {
             let mut o = TrainOptions::new(stage.clone());
@@ -1763,7 +1821,7 @@ mod tests {
                 (init.cloned(), resume, ego_motion, flow_to_rgb);
             o
         };
-        let got = |o: &TrainOptions, ckpt: &Path| forecaster_inputs(o, ckpt).expect("inputs");
+        let got = |o: &TrainOptions, ckpt: &Path| forecaster_layers(o, ckpt).expect("layers");
         // (init, resume, --ego-motion, --flow-to-rgb, checkpoint) -> inputs built.
         let cases = [
             // From an init: its inputs stay though the options leave them out; the options add.
@@ -1797,12 +1855,33 @@ mod tests {
             );
         }
         // ... and cannot add one.
-        let err = forecaster_inputs(&run(None, true, false, true), &ego)
+        let err = forecaster_layers(&run(None, true, false, true), &ego)
             .expect_err("a resume cannot grow the flow input");
         assert!(
             err.to_string().contains("flow_to_rgb") && err.to_string().contains("--init"),
             "{err}"
         );
+        // Decoder blocks: an init's stay, the options' grow them, and a resume keeps its own.
+        let with_blocks = |o: TrainOptions, n| TrainOptions {
+            decoder_blocks: n,
+            ..o
+        };
+        let two = ForecasterLayers {
+            decoder_blocks: 2,
+            ..inputs(false, true)
+        };
+        assert_eq!(got(&run(Some(&blocks), false, false, false), &absent), two);
+        assert_eq!(
+            got(
+                &with_blocks(run(Some(&flow), false, false, false), 2),
+                &absent
+            ),
+            two
+        );
+        assert_eq!(got(&run(None, true, false, false), &blocks), two);
+        let err = forecaster_layers(&with_blocks(run(None, true, false, false), 3), &blocks)
+            .expect_err("a resume cannot grow the decoder blocks");
+        assert!(err.to_string().contains("decoder blocks"), "{err}");
     }
 
     /// A tensor of `shape` uniform in [0, 1) from `rng`.
