@@ -1216,18 +1216,16 @@ pub fn train(
          Oracle stage, --init and no motion hint, got {}",
         opt.self_distill
     );
-    // The teacher: the initial Oracle, frozen (its own variables, so training leaves it).
-    let self_teacher = match (&opt.init, opt.self_distill > 0.0) {
-        (Some(init), true) => {
-            let mut vs = nn::VarStore::new(device);
-            let teacher = Oracle::new(&vs.root(), &cfg);
-            load_initial(&vs, init, "the self-distillation teacher", false)?;
-            vs.freeze();
-            teacher.encoder.set_train(false);
-            Some((vs, teacher))
-        }
-        _ => None,
-    };
+    // The teacher: the Oracle as it starts (its init just loaded), copied into variables of
+    // its own and frozen, so training leaves it.
+    let self_teacher = (opt.self_distill > 0.0).then(|| {
+        let mut vs = nn::VarStore::new(device);
+        let teacher = Oracle::new(&vs.root(), &cfg);
+        copy_matching(&vs, &oracle_vs);
+        vs.freeze();
+        teacher.encoder.set_train(false);
+        (vs, teacher)
+    });
     anyhow::ensure!(
         opt.flow_robust_px > 0.0,
         "flow_robust_px must be positive pixels, got {}",
