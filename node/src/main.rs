@@ -705,6 +705,11 @@ struct TrainArgs {
     /// its `--init`.
     #[arg(long, default_value_t = 0)]
     decoder_blocks: usize,
+    /// Forecast stage: refinement blocks per level in the RGB forecasting block (3x3
+    /// residual blocks over the recurrent state and the warped feature), each starting as
+    /// the identity; a forecaster keeps those of its `--init`.
+    #[arg(long, default_value_t = 0)]
+    refine_blocks: usize,
     /// Odometry poses: weight of the prior that pushes beyond `far_depth` the pixels above
     /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
@@ -780,6 +785,7 @@ fn train(args: TrainArgs) -> Result<()> {
         o.mask_out_of_view = args.mask_out_of_view;
         o.mirror = args.mirror;
         o.decoder_blocks = args.decoder_blocks;
+        o.refine_blocks = args.refine_blocks;
         o.self_distill = args.self_distill;
         o.sky_prior = args.sky_prior;
         o.road_bound = args.road_bound;

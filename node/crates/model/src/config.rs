@@ -109,6 +109,14 @@ pub struct ModelConfig {
     /// out of the JSON when off, as `ego_motion`).
     #[serde(default, skip_serializing_if = "is_false")]
     pub flow_to_rgb: bool,
+    /// Refinement blocks per level in the RGB forecasting block: after the warp and the
+    /// projection, residual blocks of two 3x3 convs over [last hidden state, forecast
+    /// feature] add a correction to the forecast feature (the projection alone is 1x1, so
+    /// nothing the warp cannot move, such as a disocclusion, could be corrected). Each
+    /// starts as the identity, so a forecaster grown them computes what it did. Left out
+    /// of the JSON when 0, as `decoder_blocks`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub refine_blocks: usize,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -153,6 +161,7 @@ impl ModelConfig {
             motion_hint: false,
             ego_motion: false,
             flow_to_rgb: false,
+            refine_blocks: 0,
         }
     }
 
@@ -185,6 +194,7 @@ impl ModelConfig {
             motion_hint: false,
             ego_motion: false,
             flow_to_rgb: false,
+            refine_blocks: 0,
         }
     }
 

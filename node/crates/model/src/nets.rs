@@ -668,6 +668,9 @@ pub struct RgbForecaster {
     /// Flow input ([`ModelConfig::flow_to_rgb`]): per level a zero-initialised 3x3 conv from
     /// a window step's flow features to an offset of that step's input.
     flow_in: Option<Vec<nn::Conv2D>>,
+    /// Refinement ([`ModelConfig::refine_blocks`]): per level, residual blocks over [last
+    /// hidden state, forecast feature] adding to the forecast feature.
+    refine: Vec<Vec<(nn::Conv2D, nn::Conv2D)>>,
     hidden: Vec<i64>,
 }
 
@@ -721,8 +724,46 @@ impl RgbForecaster {
             displace,
             ego: None,
             flow_in: None,
+            refine: (0..n).map(|_| Vec::new()).collect(),
             hidden: hidden.to_vec(),
         }
+    }
+
+    /// Adds `blocks` refinement blocks per level ([`ModelConfig::refine_blocks`]), under
+    /// the same path `p` and the same `feat` widths as [`RgbForecaster::with_warp`]. Each
+    /// adds `conv(elu(conv([h, f])))` to the forecast feature `f` (3x3 convs, so the
+    /// forecast can be corrected where the warp cannot move it: disocclusions, content that
+    /// changes shape), its second conv initialised to zero: a forecaster grown blocks by
+    /// `init` starts as the one it came from exactly.
+    pub fn with_refine_blocks(mut self, p: nn::Path, feat: &[i64], blocks: usize) -> Self {
+        self.refine = feat
+            .iter()
+            .zip(&self.hidden)
+            .enumerate()
+            .map(|(l, (&c, &h))| {
+                (0..blocks)
+                    .map(|j| {
+                        (
+                            conv(&p / format!("refine{l}r{j}a"), h + c, c, 3, 1),
+                            zero_conv(&p / format!("refine{l}r{j}b"), c, c, 3),
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        self
+    }
+
+    /// Refinement blocks per level.
+    pub fn refine_blocks(&self) -> usize {
+        self.refine.first().map_or(0, Vec::len)
+    }
+
+    fn refined(&self, l: usize, h: &Tensor, f: Tensor) -> Tensor {
+        self.refine[l].iter().fold(f, |f, (a, b)| {
+            let r = b.forward(&a.forward(&Tensor::cat(&[h, &f], 1)).elu());
+            f + r
+        })
     }
 
     /// Adds the ego-motion input: zero at the start, so the forecast is unchanged until it
@@ -824,7 +865,11 @@ impl RgbForecaster {
         };
         let Some(displace) = &self.displace else {
             return (0..n)
-                .map(|l| self.project[l].forward(&Tensor::cat(&[&h_of(l), &last[l]], 1)))
+                .map(|l| {
+                    let h = h_of(l);
+                    let f = self.project[l].forward(&Tensor::cat(&[&h, &last[l]], 1));
+                    self.refined(l, &h, f)
+                })
                 .collect();
         };
         // Coarse to fine: each level refines the upsampled (and doubled) coarser field.
@@ -839,7 +884,8 @@ impl RgbForecaster {
             let h = h_of(l);
             let d = &up + displace[l].forward(&Tensor::cat(&[&h, &up], 1));
             let moved = warp_features(&last[l], &d);
-            out.push(self.project[l].forward(&Tensor::cat(&[&h, &moved], 1)));
+            let f = self.project[l].forward(&Tensor::cat(&[&h, &moved], 1));
+            out.push(self.refined(l, &h, f));
             field = Some(d);
         }
         out.reverse();
@@ -1048,11 +1094,12 @@ impl DeFNet {
                 } else {
                     f
                 };
-                if cfg.flow_to_rgb {
+                let f = if cfg.flow_to_rgb {
                     f.with_flow_input(p / "rgb_forecaster", &cfg.flow_channels)
                 } else {
                     f
-                }
+                };
+                f.with_refine_blocks(p / "rgb_forecaster", &cfg.rgb_channels, cfg.refine_blocks)
             },
             flow_forecaster: FlowForecaster::new(p / "flow_forecaster", &cfg.flow_channels),
             depth_decoder: DepthDecoder::with_sky(
@@ -1265,9 +1312,12 @@ mod tests {
 
     /// A forecaster of `cfg` and one of `grown` (`cfg` with an input added) holding the
     /// first's variables, and the added layers besides (a weight and a bias per level).
-    fn grown_pair(
+    /// `a` built from `cfg`, `b` from `grown` with `a`'s variables copied in: `b` has
+    /// `extra` more variables per pyramid level.
+    fn grown_pair_by(
         cfg: &ModelConfig,
         grown: &ModelConfig,
+        extra: usize,
     ) -> ((nn::VarStore, DeFNet), (nn::VarStore, DeFNet)) {
         let dev = tch::Device::Cpu;
         let (vs_a, mut vs_b) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
@@ -1282,8 +1332,16 @@ mod tests {
                 }
             }
         });
-        assert_eq!(vs_b.len(), vs_a.len() + 2 * cfg.hidden_channels.len());
+        assert_eq!(vs_b.len(), vs_a.len() + extra * cfg.hidden_channels.len());
         ((vs_a, a), (vs_b, b))
+    }
+
+    /// [`grown_pair_by`] one zero-initialised layer (a weight and a bias) per level.
+    fn grown_pair(
+        cfg: &ModelConfig,
+        grown: &ModelConfig,
+    ) -> ((nn::VarStore, DeFNet), (nn::VarStore, DeFNet)) {
+        grown_pair_by(cfg, grown, 2)
     }
 
     /// Four random normalised images and their features from a fresh RGB encoder in `vs`.
@@ -1397,6 +1455,56 @@ mod tests {
         );
         let read = diff(&b);
         assert!(read > 1e-4, "the forecast ignores the flow ({read})");
+    }
+
+    #[test]
+    fn a_refined_forecaster_starts_as_the_one_without_and_then_corrects_it() {
+        tch::manual_seed(7);
+        let cfg = ModelConfig::tiny(5);
+        let with = ModelConfig {
+            refine_blocks: 1,
+            ..cfg.clone()
+        };
+        // Two convs (weight and bias each) per block and level.
+        let ((vs_a, a), (vs_b, b)) = grown_pair_by(&cfg, &with, 4);
+        assert_eq!(
+            (
+                a.rgb_forecaster.refine_blocks(),
+                b.rgb_forecaster.refine_blocks()
+            ),
+            (0, 1)
+        );
+        let (images, rgb) = window_of_random_images(&vs_a, &cfg);
+        let flow: Vec<Vec<Tensor>> = (0..4)
+            .map(|_| {
+                a.encode_flow(&Tensor::zeros(
+                    [1, 2, 64, 128],
+                    (Kind::Float, tch::Device::Cpu),
+                ))
+            })
+            .collect();
+        let logit = |net: &DeFNet| {
+            tch::no_grad(|| net.forward(&rgb, &flow, (&images[3], None), 64, 128).logit)
+        };
+        let start = (logit(&b) - logit(&a)).abs().max().double_value(&[]);
+        assert_eq!(
+            start, 0.0,
+            "the grown forecaster must start as the one it came from"
+        );
+        // As if trained: move the refinement blocks' second convs only.
+        tch::no_grad(|| {
+            for (name, mut v) in vs_b.variables() {
+                if name.contains(".refine") && name.contains("b.") {
+                    let _ =
+                        v.g_add_(&(Tensor::randn(v.size(), (Kind::Float, tch::Device::Cpu)) * 0.1));
+                }
+            }
+        });
+        let moved = (logit(&b) - logit(&a)).abs().max().double_value(&[]);
+        assert!(
+            moved > 1e-4,
+            "the refinement blocks do not reach the forecast ({moved})"
+        );
     }
 
     #[test]

@@ -204,6 +204,11 @@ pub struct TrainOptions {
     /// ([`ModelConfig::flow_to_rgb`]). Files from before it: off.
     #[serde(default)]
     pub flow_to_rgb: bool,
+    /// Forecast stage: refinement blocks per level in the RGB forecasting block
+    /// ([`ModelConfig::refine_blocks`]); a forecaster keeps those of its `init`, each new
+    /// one starts as the identity. Files from before it: none.
+    #[serde(default)]
+    pub refine_blocks: usize,
     /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
     /// topic, or DIS on their images with the node's default settings (`flow.*`).
     /// Files from before it: the topic.
@@ -409,6 +414,7 @@ impl TrainOptions {
             self_distill: 0.0,
             ego_motion: false,
             flow_to_rgb: false,
+            refine_blocks: 0,
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
@@ -995,12 +1001,14 @@ fn load_initial(vs: &nn::VarStore, init: &Path, what: &str, strict: bool) -> Res
 
 /// The layers a forecaster grows beside its Oracle's: the inputs it reads beside its window
 /// ([`ModelConfig::ego_motion`], [`ModelConfig::flow_to_rgb`]) and its depth decoder's
-/// residual blocks ([`ModelConfig::decoder_blocks`], at least the Oracle's).
+/// residual blocks ([`ModelConfig::decoder_blocks`], at least the Oracle's), and the
+/// forecasting block's refinement blocks ([`ModelConfig::refine_blocks`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ForecasterLayers {
     pub ego_motion: bool,
     pub flow_to_rgb: bool,
     pub decoder_blocks: usize,
+    pub refine_blocks: usize,
 }
 
 /// The layers a forecast run builds: those `opt` asks for and those of the weights it starts
@@ -1015,11 +1023,13 @@ pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
         ego_motion: opt.ego_motion,
         flow_to_rgb: opt.flow_to_rgb,
         decoder_blocks: opt.decoder_blocks,
+        refine_blocks: opt.refine_blocks,
     };
     let of = |c: &Checkpoint| ForecasterLayers {
         ego_motion: c.config.ego_motion,
         flow_to_rgb: c.config.flow_to_rgb,
         decoder_blocks: c.config.decoder_blocks,
+        refine_blocks: c.config.refine_blocks,
     };
     if opt.resume && checkpoint.exists() {
         let had = of(&load_checkpoint(checkpoint)?);
@@ -1034,14 +1044,17 @@ pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
                 checkpoint.display()
             );
         }
-        anyhow::ensure!(
-            asked.decoder_blocks <= had.decoder_blocks,
-            "{}: resuming a forecaster with {} decoder blocks; a resume cannot grow them to {} \
-             (start a new run from it with --init instead)",
-            checkpoint.display(),
-            had.decoder_blocks,
-            asked.decoder_blocks
-        );
+        for (name, asked, had) in [
+            ("decoder", asked.decoder_blocks, had.decoder_blocks),
+            ("refine", asked.refine_blocks, had.refine_blocks),
+        ] {
+            anyhow::ensure!(
+                asked <= had,
+                "{}: resuming a forecaster with {had} {name} blocks; a resume cannot grow them \
+                 to {asked} (start a new run from it with --init instead)",
+                checkpoint.display(),
+            );
+        }
         return Ok(had);
     }
     let Some(init) = &opt.init else {
@@ -1059,6 +1072,7 @@ pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
         ego_motion: asked.ego_motion || had.ego_motion,
         flow_to_rgb: asked.flow_to_rgb || had.flow_to_rgb,
         decoder_blocks: asked.decoder_blocks.max(had.decoder_blocks),
+        refine_blocks: asked.refine_blocks.max(had.refine_blocks),
     };
     if layers != asked {
         tracing::info!(?layers, init = %init.display(), "forecaster layers taken from the initial weights");
@@ -1148,6 +1162,7 @@ pub fn train(
             cfg.sky_residual = opt.sky_residual;
             let layers = forecaster_layers(opt, &weights_path)?;
             (cfg.ego_motion, cfg.flow_to_rgb) = (layers.ego_motion, layers.flow_to_rgb);
+            cfg.refine_blocks = layers.refine_blocks;
             // Blocks beyond the Oracle's start as the identity: the warm start is unchanged.
             cfg.decoder_blocks = cfg.decoder_blocks.max(layers.decoder_blocks);
             (vs, o, cfg)
@@ -1163,6 +1178,7 @@ pub fn train(
     opt.motion_hint = cfg.motion_hint;
     opt.ego_motion = cfg.ego_motion;
     opt.flow_to_rgb = cfg.flow_to_rgb;
+    opt.refine_blocks = cfg.refine_blocks;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
@@ -1244,6 +1260,10 @@ pub fn train(
     anyhow::ensure!(
         !opt.ego_motion || opt.pose_source == PoseSource::Odometry,
         "ego_motion needs odometry poses: the forecaster reads them"
+    );
+    anyhow::ensure!(
+        opt.refine_blocks == 0 || opt.stage != Stage::Oracle,
+        "refine_blocks grow the forecasting block: they need the forecast stage"
     );
     anyhow::ensure!(
         !opt.flow_to_rgb || opt.use_flow,
@@ -1781,37 +1801,41 @@ mod tests {
             oracle: dir.path().join("oracle.safetensors"),
         };
         // A forecaster with the given layers: `dir/NAME.json`, and an empty weight file.
-        let saved_with = |name: &str, ego_motion: bool, flow_to_rgb: bool, decoder_blocks| {
-            let c = Checkpoint {
-                config: ModelConfig {
-                    ego_motion,
-                    flow_to_rgb,
-                    decoder_blocks,
-                    ..ModelConfig::tiny(5)
-                },
-                options: TrainOptions::new(stage.clone()),
-                step: 3,
-                seconds: 1.0,
-                samples_per_second: 1.0,
-                last_loss: 0.5,
+        let saved_with =
+            |name: &str, ego_motion: bool, flow_to_rgb: bool, (decoder_blocks, refine_blocks)| {
+                let c = Checkpoint {
+                    config: ModelConfig {
+                        ego_motion,
+                        flow_to_rgb,
+                        decoder_blocks,
+                        refine_blocks,
+                        ..ModelConfig::tiny(5)
+                    },
+                    options: TrainOptions::new(stage.clone()),
+                    step: 3,
+                    seconds: 1.0,
+                    samples_per_second: 1.0,
+                    last_loss: 0.5,
+                };
+                let json = serde_json::to_string(&c).expect("a checkpoint serialises");
+                std::fs::write(dir.path().join(format!("{name}.json")), json).expect("writing");
+                // Only its presence is read here (a resume needs a checkpoint to continue).
+                let weights = dir.path().join(format!("{name}.safetensors"));
+                std::fs::write(&weights, b"").expect("writing");
+                weights
             };
-            let json = serde_json::to_string(&c).expect("a checkpoint serialises");
-            std::fs::write(dir.path().join(format!("{name}.json")), json).expect("writing");
-            // Only its presence is read here (a resume needs a checkpoint to continue).
-            let weights = dir.path().join(format!("{name}.safetensors"));
-            std::fs::write(&weights, b"").expect("writing");
-            weights
-        };
         let saved =
-            |name: &str, ego_motion, flow_to_rgb| saved_with(name, ego_motion, flow_to_rgb, 0);
+            |name: &str, ego_motion, flow_to_rgb| saved_with(name, ego_motion, flow_to_rgb, (0, 0));
         let inputs = |ego_motion, flow_to_rgb| ForecasterLayers {
             ego_motion,
             flow_to_rgb,
             decoder_blocks: 0,
+            refine_blocks: 0,
         };
         let flow = saved("flow", false, true);
         let ego = saved("ego", true, false);
-        let blocks = saved_with("blocks", false, true, 2);
+        let blocks = saved_with("blocks", false, true, (2, 0));
+        let refined = saved_with("refined", false, true, (0, 1));
         let absent = dir.path().join("none.safetensors");
         let run = |init: Option<&PathBuf>, resume: bool, ego_motion: bool, flow_to_rgb: bool| {
             let mut o = TrainOptions::new(stage.clone());
@@ -1880,6 +1904,27 @@ mod tests {
         let err = forecaster_layers(&with_blocks(run(None, true, false, false), 3), &blocks)
             .expect_err("a resume cannot grow the decoder blocks");
         assert!(err.to_string().contains("decoder blocks"), "{err}");
+        // Refinement blocks: the same rules.
+        let with_refine = |o: TrainOptions, n| TrainOptions {
+            refine_blocks: n,
+            ..o
+        };
+        let one = ForecasterLayers {
+            refine_blocks: 1,
+            ..inputs(false, true)
+        };
+        assert_eq!(got(&run(Some(&refined), false, false, false), &absent), one);
+        assert_eq!(
+            got(
+                &with_refine(run(Some(&flow), false, false, false), 1),
+                &absent
+            ),
+            one
+        );
+        assert_eq!(got(&run(None, true, false, false), &refined), one);
+        let err = forecaster_layers(&with_refine(run(None, true, false, false), 2), &refined)
+            .expect_err("a resume cannot grow the refinement blocks");
+        assert!(err.to_string().contains("refine blocks"), "{err}");
     }
 
     /// A tensor of `shape` uniform in [0, 1) from `rng`.
