@@ -1883,48 +1883,45 @@ mod tests {
             err.to_string().contains("flow_to_rgb") && err.to_string().contains("--init"),
             "{err}"
         );
-        // Decoder blocks: an init's stay, the options' grow them, and a resume keeps its own.
-        let with_blocks = |o: TrainOptions, n| TrainOptions {
-            decoder_blocks: n,
-            ..o
-        };
-        let two = ForecasterLayers {
-            decoder_blocks: 2,
-            ..inputs(false, true)
-        };
-        assert_eq!(got(&run(Some(&blocks), false, false, false), &absent), two);
-        assert_eq!(
-            got(
-                &with_blocks(run(Some(&flow), false, false, false), 2),
-                &absent
-            ),
-            two
-        );
-        assert_eq!(got(&run(None, true, false, false), &blocks), two);
-        let err = forecaster_layers(&with_blocks(run(None, true, false, false), 3), &blocks)
-            .expect_err("a resume cannot grow the decoder blocks");
-        assert!(err.to_string().contains("decoder blocks"), "{err}");
-        // Refinement blocks: the same rules.
-        let with_refine = |o: TrainOptions, n| TrainOptions {
-            refine_blocks: n,
-            ..o
-        };
-        let one = ForecasterLayers {
-            refine_blocks: 1,
-            ..inputs(false, true)
-        };
-        assert_eq!(got(&run(Some(&refined), false, false, false), &absent), one);
-        assert_eq!(
-            got(
-                &with_refine(run(Some(&flow), false, false, false), 1),
-                &absent
-            ),
-            one
-        );
-        assert_eq!(got(&run(None, true, false, false), &refined), one);
-        let err = forecaster_layers(&with_refine(run(None, true, false, false), 2), &refined)
-            .expect_err("a resume cannot grow the refinement blocks");
-        assert!(err.to_string().contains("refine blocks"), "{err}");
+        // Decoder and refinement blocks: an init's stay, the options' grow them, and a resume
+        // keeps its own and cannot grow them.
+        type Blocks = fn(&mut ForecasterLayers) -> &mut usize;
+        let decoder: Blocks = |l| &mut l.decoder_blocks;
+        let refine: Blocks = |l| &mut l.refine_blocks;
+        for (field, saved, n, name) in [
+            (decoder, &blocks, 2, "decoder"),
+            (refine, &refined, 1, "refine"),
+        ] {
+            let asking = |o: TrainOptions, n: usize| {
+                let mut l = ForecasterLayers {
+                    decoder_blocks: o.decoder_blocks,
+                    refine_blocks: o.refine_blocks,
+                    ..inputs(false, false)
+                };
+                *field(&mut l) = n;
+                TrainOptions {
+                    decoder_blocks: l.decoder_blocks,
+                    refine_blocks: l.refine_blocks,
+                    ..o
+                }
+            };
+            let mut want = inputs(false, true);
+            *field(&mut want) = n;
+            assert_eq!(
+                got(&run(Some(saved), false, false, false), &absent),
+                want,
+                "{name}"
+            );
+            assert_eq!(
+                got(&asking(run(Some(&flow), false, false, false), n), &absent),
+                want,
+                "{name}"
+            );
+            assert_eq!(got(&run(None, true, false, false), saved), want, "{name}");
+            let err = forecaster_layers(&asking(run(None, true, false, false), n + 1), saved)
+                .expect_err("a resume cannot grow the blocks");
+            assert!(err.to_string().contains(&format!("{name} blocks")), "{err}");
+        }
     }
 
     /// A tensor of `shape` uniform in [0, 1) from `rng`.
