@@ -102,6 +102,7 @@ impl NetNs {
             );
         };
         let _ = Command::new("ip").args(["netns", "del", &name]).output();
+        remove_stale_namespaces();
         ip(&["netns", "add", &name]);
         let ns = NetNs { name };
         ip(&["netns", "exec", &ns.name, "ip", "link", "set", "lo", "up"]);
@@ -143,6 +144,35 @@ impl NetNs {
         let mut c = Command::new("ip");
         c.args(["netns", "exec", &self.name]).arg(program);
         c
+    }
+}
+
+/// Deletes the namespaces a killed test run left behind (its `Drop` never ran): ours are
+/// named `defnet-TAG-PID`, and one whose process is gone and that holds no process is stale.
+fn remove_stale_namespaces() {
+    let Ok(o) = Command::new("ip").args(["netns", "list"]).output() else {
+        return;
+    };
+    for line in String::from_utf8_lossy(&o.stdout).lines() {
+        let Some(name) = line.split_whitespace().next() else {
+            continue;
+        };
+        let Some(pid) = name
+            .strip_prefix("defnet-")
+            .and_then(|rest| rest.rsplit_once('-'))
+            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        let alive = std::path::Path::new(&format!("/proc/{pid}")).exists();
+        let holds = Command::new("ip")
+            .args(["netns", "pids", name])
+            .output()
+            .map(|o| !o.stdout.is_empty())
+            .unwrap_or(true);
+        if !alive && !holds {
+            let _ = Command::new("ip").args(["netns", "del", name]).output();
+        }
     }
 }
 
