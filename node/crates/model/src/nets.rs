@@ -38,6 +38,30 @@ fn zero_conv(p: nn::Path, cin: i64, cout: i64, k: i64) -> nn::Conv2D {
     )
 }
 
+/// A residual block that starts as the identity: `x + conv(elu(conv(input)))`, 3x3 convs,
+/// the second initialised to zero, so a network grown blocks by `init` from one without them
+/// computes what that one did. Its variables are `{name}a` and `{name}b` under `p`.
+#[derive(Debug)]
+struct IdentityBlock {
+    a: nn::Conv2D,
+    b: nn::Conv2D,
+}
+
+impl IdentityBlock {
+    /// `cin`: channels of the block's input; `c`: of the signal it adds to.
+    fn new(p: &nn::Path, name: &str, cin: i64, c: i64) -> Self {
+        IdentityBlock {
+            a: conv(p / format!("{name}a"), cin, c, 3, 1),
+            b: zero_conv(p / format!("{name}b"), c, c, 3),
+        }
+    }
+
+    /// `x` plus the block's correction read from `input` (`x` itself for a plain block).
+    fn forward(&self, input: &Tensor, x: &Tensor) -> Tensor {
+        x + self.b.forward(&self.a.forward(input).elu())
+    }
+}
+
 fn up2(x: &Tensor) -> Tensor {
     let s = x.size();
     x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None)
@@ -112,7 +136,7 @@ pub struct DepthDecoder {
     fuse: Vec<nn::Conv2D>,
     /// Per stage (coarse to fine, as `fuse`): residual blocks after the fuse conv
     /// ([`ModelConfig::decoder_blocks`]).
-    blocks: Vec<Vec<(nn::Conv2D, nn::Conv2D)>>,
+    blocks: Vec<Vec<IdentityBlock>>,
     out: nn::Conv2D,
     image_skip: bool,
     motion_hint: bool,
@@ -320,12 +344,7 @@ impl DepthDecoder {
             .map(|l| {
                 let c = dec[l];
                 (0..blocks)
-                    .map(|j| {
-                        (
-                            conv(&p / format!("fuse{l}r{j}a"), c, c, 3, 1),
-                            zero_conv(&p / format!("fuse{l}r{j}b"), c, c, 3),
-                        )
-                    })
+                    .map(|j| IdentityBlock::new(&p, &format!("fuse{l}r{j}"), c, c))
                     .collect()
             })
             .collect();
@@ -395,8 +414,8 @@ impl DepthDecoder {
                 x = Tensor::cat(&[&x, &h.to_kind(x.kind())], 1);
             }
             x = self.fuse[i].forward(&x).elu();
-            for (a, b) in &self.blocks[i] {
-                x = &x + b.forward(&a.forward(&x).elu());
+            for block in &self.blocks[i] {
+                x = block.forward(&x, &x);
             }
         }
         let sky = self
@@ -670,7 +689,7 @@ pub struct RgbForecaster {
     flow_in: Option<Vec<nn::Conv2D>>,
     /// Refinement ([`ModelConfig::refine_blocks`]): per level, residual blocks over [last
     /// hidden state, forecast feature] adding to the forecast feature.
-    refine: Vec<Vec<(nn::Conv2D, nn::Conv2D)>>,
+    refine: Vec<Vec<IdentityBlock>>,
     hidden: Vec<i64>,
 }
 
@@ -742,12 +761,7 @@ impl RgbForecaster {
             .enumerate()
             .map(|(l, (&c, &h))| {
                 (0..blocks)
-                    .map(|j| {
-                        (
-                            conv(&p / format!("refine{l}r{j}a"), h + c, c, 3, 1),
-                            zero_conv(&p / format!("refine{l}r{j}b"), c, c, 3),
-                        )
-                    })
+                    .map(|j| IdentityBlock::new(&p, &format!("refine{l}r{j}"), h + c, c))
                     .collect()
             })
             .collect();
@@ -760,10 +774,9 @@ impl RgbForecaster {
     }
 
     fn refined(&self, l: usize, h: &Tensor, f: Tensor) -> Tensor {
-        self.refine[l].iter().fold(f, |f, (a, b)| {
-            let r = b.forward(&a.forward(&Tensor::cat(&[h, &f], 1)).elu());
-            f + r
-        })
+        self.refine[l]
+            .iter()
+            .fold(f, |f, block| block.forward(&Tensor::cat(&[h, &f], 1), &f))
     }
 
     /// Adds the ego-motion input: zero at the start, so the forecast is unchanged until it

@@ -1885,28 +1885,31 @@ mod tests {
         );
         // Decoder and refinement blocks: an init's stay, the options' grow them, and a resume
         // keeps its own and cannot grow them.
-        type Blocks = fn(&mut ForecasterLayers) -> &mut usize;
-        let decoder: Blocks = |l| &mut l.decoder_blocks;
-        let refine: Blocks = |l| &mut l.refine_blocks;
-        for (field, saved, n, name) in [
-            (decoder, &blocks, 2, "decoder"),
-            (refine, &refined, 1, "refine"),
-        ] {
-            let asking = |o: TrainOptions, n: usize| {
-                let mut l = ForecasterLayers {
-                    decoder_blocks: o.decoder_blocks,
-                    refine_blocks: o.refine_blocks,
-                    ..inputs(false, false)
-                };
-                *field(&mut l) = n;
-                TrainOptions {
-                    decoder_blocks: l.decoder_blocks,
-                    refine_blocks: l.refine_blocks,
-                    ..o
-                }
+        type OfOptions = fn(&mut TrainOptions) -> &mut usize;
+        type OfLayers = fn(&mut ForecasterLayers) -> &mut usize;
+        let cases: [(OfOptions, OfLayers, _, _, _); 2] = [
+            (
+                |o| &mut o.decoder_blocks,
+                |l| &mut l.decoder_blocks,
+                &blocks,
+                2,
+                "decoder",
+            ),
+            (
+                |o| &mut o.refine_blocks,
+                |l| &mut l.refine_blocks,
+                &refined,
+                1,
+                "refine",
+            ),
+        ];
+        for (of_options, of_layers, saved, n, name) in cases {
+            let asking = |mut o: TrainOptions, n: usize| {
+                *of_options(&mut o) = n;
+                o
             };
             let mut want = inputs(false, true);
-            *field(&mut want) = n;
+            *of_layers(&mut want) = n;
             assert_eq!(
                 got(&run(Some(saved), false, false, false), &absent),
                 want,
