@@ -115,6 +115,7 @@ fn learned_pose_training_runs_both_stages_and_evaluates() {
         frames: 24,
         camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
         stops: true,
+        traffic: true,
     };
     let bag = dir.path().join("drive");
     write_sequence(&p, 5, &bag, || {}).unwrap();

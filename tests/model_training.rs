@@ -20,6 +20,7 @@ const TINY: SynthParams = SynthParams {
     frames: 24,
     camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
     stops: true,
+    traffic: true,
 };
 
 /// Copies a bag without the topics in `drop`.

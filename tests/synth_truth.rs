@@ -23,6 +23,7 @@ const SMALL: SynthParams = SynthParams {
     frames: 40,
     camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
     stops: true,
+    traffic: true,
 };
 
 /// Bilinear sample of channel `k` of an rgb8 image at continuous pixel coordinates (centres at +0.5).

@@ -976,6 +976,10 @@ struct SynthArgs {
     /// Drive without stops.
     #[arg(long)]
     no_stops: bool,
+    /// A static world: the traffic stays where it starts (and no vehicle leads the ego in
+    /// its lane), so only the ego moves.
+    #[arg(long)]
+    static_world: bool,
     /// Datasets: render only the scenes of this split (train, val or test), with the names
     /// and splits they have in the full dataset (e.g. its test scenes at another size).
     #[arg(long)]
@@ -990,6 +994,7 @@ fn synth(args: SynthArgs) -> Result<()> {
         frames: args.frames,
         camera_height: args.camera_height,
         stops: !args.no_stops,
+        traffic: !args.static_world,
     };
     params.validate()?;
     let bar = indicatif::ProgressBar::new(params.frames as u64 * args.sequences as u64);

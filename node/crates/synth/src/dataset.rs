@@ -32,6 +32,10 @@ pub struct SynthParams {
     pub camera_height: f64,
     /// Whether drives include stops.
     pub stops: bool,
+    /// Whether the traffic moves. Without, every vehicle stays where it is at the start and
+    /// the one ahead in the ego's lane is left out: a static world, where only the ego moves
+    /// (what a forecast can get from the ego-motion alone).
+    pub traffic: bool,
 }
 
 impl Default for SynthParams {
@@ -43,6 +47,7 @@ impl Default for SynthParams {
             frames: 100,
             camera_height: defnet_msgs::planning::DEFAULT_CAMERA_HEIGHT_M,
             stops: true,
+            traffic: true,
         }
     }
 }
@@ -143,17 +148,19 @@ pub fn build_scene(params: &SynthParams, seed: u64) -> (World, EgoDrive, Camera)
         params.stops,
     );
     let length = ego.s(duration) + 150.0;
-    (
-        World::generate(
-            seed,
-            WorldParams {
-                length,
-                curve_probability: 0.6,
-            },
-        ),
-        ego,
-        camera,
-    )
+    let world = World::generate(
+        seed,
+        WorldParams {
+            length,
+            curve_probability: 0.6,
+        },
+    );
+    let world = if params.traffic {
+        world
+    } else {
+        world.without_traffic()
+    };
+    (world, ego, camera)
 }
 
 /// Renders the sequence of scene `seed` and writes it as a bag at `out`; `on_frame` is called

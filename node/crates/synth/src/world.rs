@@ -557,6 +557,22 @@ impl World {
         }
     }
 
+    /// The same scene with its traffic stopped: every vehicle in a lane stays at its pose at
+    /// time 0, and the one following the ego in its lane (which would stand in its way) is
+    /// removed.
+    pub fn without_traffic(mut self) -> World {
+        let objects = std::mem::take(&mut self.objects);
+        self.objects = objects
+            .into_iter()
+            .filter(|o| !matches!(o.motion, Motion::FollowEgo { .. }))
+            .map(|o| Object {
+                motion: Motion::Static(self.pose_of(&o, 0.0, 0.0)),
+                ..o
+            })
+            .collect();
+        self
+    }
+
     /// Adds a static object made of `parts` at `pose` (`T_world_object`).
     pub fn add_static(&mut self, parts: Vec<Part>, pose: Isometry3<f64>) {
         self.objects.push(Object::new(parts, Motion::Static(pose)));
@@ -565,7 +581,11 @@ impl World {
     /// Pose of object `i` at `time` (seconds from the start of the drive), given the ego's arc
     /// length at that time.
     pub fn object_pose(&self, i: usize, time: f64, ego_s: f64) -> Isometry3<f64> {
-        match self.objects[i].motion {
+        self.pose_of(&self.objects[i], time, ego_s)
+    }
+
+    fn pose_of(&self, object: &Object, time: f64, ego_s: f64) -> Isometry3<f64> {
+        match object.motion {
             Motion::Static(pose) => pose,
             Motion::Lane { s0, lateral, speed } => {
                 let s = s0 + speed * time;
@@ -576,6 +596,47 @@ impl World {
             Motion::FollowEgo { gap, lateral } => {
                 let (c, h) = self.road.pose(ego_s + gap);
                 yaw_pose(c + Vector2::new(-h.sin(), h.cos()) * lateral, 0.0, h)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_world_without_traffic_keeps_every_vehicle_where_it_starts_but_the_one_ahead() {
+        let params = WorldParams {
+            length: 300.0,
+            curve_probability: 0.6,
+        };
+        // A scene with moving traffic and a vehicle following the ego.
+        let world = (0..50)
+            .map(|seed| World::generate(seed, params))
+            .find(|w| {
+                w.objects
+                    .iter()
+                    .any(|o| matches!(o.motion, Motion::Lane { .. }))
+                    && w.objects
+                        .iter()
+                        .any(|o| matches!(o.motion, Motion::FollowEgo { .. }))
+            })
+            .expect("a scene with traffic");
+        let kept: Vec<Isometry3<f64>> = (0..world.objects.len())
+            .filter(|&i| !matches!(world.objects[i].motion, Motion::FollowEgo { .. }))
+            .map(|i| world.object_pose(i, 0.0, 0.0))
+            .collect();
+        let still = world.clone().without_traffic();
+        assert_eq!(still.objects.len(), kept.len());
+        assert!(still.objects.iter().all(|o| !o.is_moving()));
+        for (i, start) in kept.iter().enumerate() {
+            for (time, ego_s) in [(0.0, 0.0), (5.0, 40.0)] {
+                let d = (still.object_pose(i, time, ego_s).to_homogeneous()
+                    - start.to_homogeneous())
+                .abs()
+                .max();
+                assert!(d < 1e-12, "object {i} at {time} s moved by {d}");
             }
         }
     }
