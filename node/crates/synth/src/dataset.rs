@@ -34,8 +34,13 @@ pub struct SynthParams {
     pub stops: bool,
     /// Whether the traffic moves. Without, every vehicle stays where it is at the start and
     /// the one ahead in the ego's lane is left out: a static world, where only the ego moves
-    /// (what a forecast can get from the ego-motion alone).
+    /// (what a forecast can get from the ego-motion alone). Manifests from before it: moving.
+    #[serde(default = "moving")]
     pub traffic: bool,
+}
+
+fn moving() -> bool {
+    true
 }
 
 impl Default for SynthParams {
@@ -333,4 +338,22 @@ pub fn write_dataset_split(
     })?;
     std::fs::write(&path, text).map_err(|e| BagError::io(path, e))?;
     Ok(manifest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn params_written_before_the_static_world_read_as_moving_traffic() {
+        let mut json = serde_json::to_value(SynthParams::default()).expect("params serialise");
+        let removed = json
+            .as_object_mut()
+            .and_then(|o| o.remove("traffic"))
+            .expect("a traffic field");
+        assert_eq!(removed, serde_json::Value::Bool(true));
+        let read: SynthParams = serde_json::from_value(json).expect("an older manifest's params");
+        assert!(read.traffic);
+        assert_eq!(read, SynthParams::default());
+    }
 }
