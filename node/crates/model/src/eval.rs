@@ -277,6 +277,45 @@ pub fn constant_velocity_motion(seq: &Sequence, t: usize, k: usize) -> Option<Is
     Some(motion)
 }
 
+/// The ego-motion of the last `k` frames (fewer where the drive is younger) extrapolated
+/// over the next `k` (constant velocity measured over the horizon): `T_{t+k, t}`. The camera's
+/// jitter, which one frame step extrapolated `k` times multiplies, averages out over the
+/// longer baseline. `None` without odometry for those frames, or at the first frame.
+pub fn horizon_velocity_motion(seq: &Sequence, t: usize, k: usize) -> Option<Isometry3<f64>> {
+    let b = k.min(t);
+    if b == 0 {
+        return None;
+    }
+    let past = seq.frames[t].pose?.inverse() * seq.frames[t - b].pose?; // T_{t, t-b}
+    if b == k {
+        return Some(past);
+    }
+    // A fraction of a motion: rotation and translation scaled alike (small steps).
+    let f = k as f64 / b as f64;
+    Some(Isometry3::from_parts(
+        (past.translation.vector * f).into(),
+        past.rotation.powf(f),
+    ))
+}
+
+/// Depth of frame t (at the ground truth's size) forward-warped by
+/// [`horizon_velocity_motion`].
+pub fn horizon_velocity_warp(
+    seq: &Sequence,
+    t: usize,
+    k: usize,
+    depth: &[f32],
+) -> Option<Vec<f32>> {
+    let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
+    Some(forward_warp_depth(
+        depth,
+        h,
+        w,
+        source_intrinsics(seq)?,
+        &horizon_velocity_motion(seq, t, k)?,
+    ))
+}
+
 /// The true motion `T_{t+k, t}` from odometry.
 pub fn true_motion(seq: &Sequence, t: usize, k: usize) -> Option<Isometry3<f64>> {
     Some(seq.frames[t + k].pose?.inverse() * seq.frames[t].pose?)
@@ -1125,12 +1164,18 @@ pub fn evaluate(
                     if let Some(cv) = constant_velocity_warp(&seq, t, k, &preds[0].1) {
                         preds.push(("cv_warp".into(), cv));
                     }
+                    if let Some(cv) = horizon_velocity_warp(&seq, t, k, &preds[0].1) {
+                        preds.push(("cv_warp_horizon".into(), cv));
+                    }
                     // Headroom: what perfect current depth would give (ground truth of t,
                     // copied, and warped by constant velocity and by the true ego-motion).
                     if let Some(gt_t) = seq.frames[t].depth_gt.as_ref() {
                         preds.push(("ref_gt_copy_last".into(), gt_t.clone()));
                         if let Some(cv) = constant_velocity_warp(&seq, t, k, gt_t) {
                             preds.push(("ref_gt_cv_warp".into(), cv));
+                        }
+                        if let Some(cv) = horizon_velocity_warp(&seq, t, k, gt_t) {
+                            preds.push(("ref_gt_cv_warp_horizon".into(), cv));
                         }
                         if let (Some(m), Some(intr)) =
                             (true_motion(&seq, t, k), source_intrinsics(&seq))
@@ -1773,6 +1818,77 @@ mod tests {
             }
         }
         d
+    }
+
+    /// A drive whose camera poses (`T_world_camera`) are `poses`, one frame each.
+    fn drive_along(poses: &[Isometry3<f64>]) -> Sequence {
+        let zeros = |s: [i64; 3]| Tensor::zeros(s, (tch::Kind::Float, tch::Device::Cpu));
+        Sequence {
+            name: "drive".into(),
+            frames: poses
+                .iter()
+                .enumerate()
+                .map(|(i, p)| crate::data::Frame {
+                    stamp_ns: i as i64 * 100_000_000,
+                    image: zeros([3, 2, 2]),
+                    flow: zeros([2, 2, 2]),
+                    pose: Some(*p),
+                    depth_gt: None,
+                })
+                .collect(),
+            k: Tensor::eye(3, (tch::Kind::Float, tch::Device::Cpu)),
+            source_size: (2, 2),
+        }
+    }
+
+    #[test]
+    fn the_velocity_over_the_horizon_averages_the_cameras_jitter_out() {
+        // A constant step of 1 m along the optical axis and a 0.01 rad turn per frame (10
+        // fps), with a pitch jitter of `a` rad at 3 Hz on top.
+        let step = Isometry3::from_parts(
+            nalgebra::Translation3::new(0.0, 0.0, 1.0),
+            nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.01, 0.0),
+        );
+        let pose = |i: usize, a: f64| {
+            let jitter = a * (2.0 * std::f64::consts::PI * 3.0 * i as f64 / 10.0).sin();
+            let drive = (0..i).fold(Isometry3::identity(), |p, _| p * step);
+            drive * nalgebra::UnitQuaternion::from_euler_angles(jitter, 0.0, 0.0)
+        };
+        let error = |m: Isometry3<f64>, truth: Isometry3<f64>| {
+            let e = m.inverse() * truth;
+            e.rotation.angle() + e.translation.vector.norm()
+        };
+        let smooth = drive_along(&(0..30).map(|i| pose(i, 0.0)).collect::<Vec<_>>());
+        let shaky = drive_along(&(0..30).map(|i| pose(i, 0.005)).collect::<Vec<_>>());
+        for k in [5, 10] {
+            let (mut one_step, mut horizon) = (0.0, 0.0);
+            for t in 10..18 {
+                // Without jitter both are the motion itself (a constant turn is exact).
+                let truth = true_motion(&smooth, t, k).expect("poses");
+                let cv = constant_velocity_motion(&smooth, t, k).expect("poses");
+                let hv = horizon_velocity_motion(&smooth, t, k).expect("poses");
+                assert!(
+                    error(cv, truth) < 1e-9 && error(hv, truth) < 1e-9,
+                    "k={k} t={t}"
+                );
+                let truth = true_motion(&shaky, t, k).expect("poses");
+                one_step += error(
+                    constant_velocity_motion(&shaky, t, k).expect("poses"),
+                    truth,
+                );
+                horizon += error(horizon_velocity_motion(&shaky, t, k).expect("poses"), truth);
+            }
+            assert!(horizon < 0.5 * one_step, "k={k}: {horizon} vs {one_step}");
+        }
+        // A drive younger than the horizon: the motion so far, scaled to the horizon.
+        let straight: Vec<Isometry3<f64>> = (0..12)
+            .map(|i| Isometry3::translation(0.0, 0.0, i as f64))
+            .collect();
+        let young = drive_along(&straight);
+        let truth = true_motion(&young, 3, 5).expect("poses");
+        let hv = horizon_velocity_motion(&young, 3, 5).expect("poses");
+        assert!(error(hv, truth) < 1e-9);
+        assert!(horizon_velocity_motion(&young, 0, 5).is_none());
     }
 
     #[test]
