@@ -392,19 +392,9 @@ fn shipped_weights_beat_copy_last_on_the_bundled_drive() {
 
 #[test]
 fn streaming_forecaster_equals_full_window_recompute() {
-    // The paper's model, and heads that encode their window themselves (their features
-    // are cached per head).
-    for own_encoder in [false, true] {
-        streaming_equals_full_window_recompute(ModelConfig {
-            own_encoder,
-            ..ModelConfig::tiny(0)
-        });
-    }
-}
-
-fn streaming_equals_full_window_recompute(cfg: ModelConfig) {
     use defnet_model::forecaster::{Forecaster, Precision};
     tch::manual_seed(5);
+    let cfg = ModelConfig::tiny(0);
     let mut f = Forecaster::untrained(&cfg, &[5, 10], tch::Device::Cpu, Precision::F32).unwrap();
     let frames: Vec<(Tensor, Tensor)> = (0..13)
         .map(|_| {

@@ -710,14 +710,6 @@ struct TrainArgs {
     /// the identity; a forecaster keeps those of its `--init`.
     #[arg(long, default_value_t = 0)]
     refine_blocks: usize,
-    /// Forecast stage: the forecaster trains an RGB encoder of its own, started as the
-    /// Oracle's, instead of reading the Oracle's frozen features (one more encoder pass per
-    /// frame and forecaster); a forecaster keeps that of its `--init`.
-    #[arg(long)]
-    own_encoder: bool,
-    /// Forecast stage, with `--own-encoder`: its learning rate as a fraction of `--lr`.
-    #[arg(long, default_value_t = 1.0)]
-    own_encoder_lr: f64,
     /// Odometry poses: weight of the prior that pushes beyond `far_depth` the pixels above
     /// the horizon that no baseline shows parallax for (the sky); 0 turns it off.
     #[arg(long, default_value_t = 0.0)]
@@ -794,8 +786,6 @@ fn train(args: TrainArgs) -> Result<()> {
         o.mirror = args.mirror;
         o.decoder_blocks = args.decoder_blocks;
         o.refine_blocks = args.refine_blocks;
-        o.own_encoder = args.own_encoder;
-        o.own_encoder_lr = args.own_encoder_lr;
         o.self_distill = args.self_distill;
         o.sky_prior = args.sky_prior;
         o.road_bound = args.road_bound;

@@ -117,13 +117,6 @@ pub struct ModelConfig {
     /// of the JSON when 0, as `decoder_blocks`.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub refine_blocks: usize,
-    /// The forecaster encodes its window with an RGB encoder of its own, started as the
-    /// Oracle's and trained with the forecaster, instead of reading the Oracle's frozen
-    /// features: one more encoder pass per frame and forecaster. Off: the paper's model (one
-    /// encoder shared by all horizons), and files from before it (left out of the JSON when
-    /// off, as `ego_motion`).
-    #[serde(default, skip_serializing_if = "is_false")]
-    pub own_encoder: bool,
 }
 
 /// Default of [`ModelConfig::far_depth`]: the evaluation cap (KITTI's 80 m).
@@ -169,7 +162,6 @@ impl ModelConfig {
             ego_motion: false,
             flow_to_rgb: false,
             refine_blocks: 0,
-            own_encoder: false,
         }
     }
 
@@ -203,7 +195,6 @@ impl ModelConfig {
             ego_motion: false,
             flow_to_rgb: false,
             refine_blocks: 0,
-            own_encoder: false,
         }
     }
 

@@ -1131,23 +1131,6 @@ pub fn evaluate(
                 } else {
                     BTreeMap::new()
                 };
-                // The window features of the forecasters with an encoder of their own.
-                let encode_own = |frames: &[Tensor]| -> BTreeMap<usize, Vec<Vec<Tensor>>> {
-                    nets.iter()
-                        .filter(|n| n.k == k)
-                        .enumerate()
-                        .filter(|(_, n)| n.net.has_own_encoder())
-                        .map(|(i, net)| {
-                            let feats = frames
-                                .iter()
-                                .map(|x| net.net.rgb_features(x, Vec::new))
-                                .collect();
-                            (i, feats)
-                        })
-                        .collect()
-                };
-                let own = encode_own(&normalised);
-                let own_m = encode_own(&normalised_m);
                 for t in cfg.span() - 1..n.saturating_sub(k) {
                     let Some(gt) = seq.frames[t + k].depth_gt.as_ref() else {
                         continue;
@@ -1224,7 +1207,7 @@ pub fn evaluate(
                                 .forward_with_ego(&rgb, &fl, (image, sky_t), ego, h, w)
                         };
                         let out = pass(
-                            own.get(&i).map_or(&feats, |o| o),
+                            &feats,
                             &flows,
                             &normalised[t],
                             oracle_sky[t].as_ref(),
@@ -1232,7 +1215,7 @@ pub fn evaluate(
                         );
                         let published = if mirror_tta {
                             let out_m = pass(
-                                own_m.get(&i).map_or(&feats_m, |o| o),
+                                &feats_m,
                                 &flows_m,
                                 &normalised_m[t],
                                 oracle_sky_m[t].as_ref(),

@@ -58,10 +58,7 @@ struct Head {
 struct Cached {
     /// The normalised image (the decoders' image skip).
     image: Tensor,
-    /// The Oracle encoder's features, read by every head without an encoder of its own.
     rgb: Vec<Tensor>,
-    /// Per head, its own encoder's features ([`ModelConfig::own_encoder`]), if it has one.
-    own_rgb: Vec<Option<Vec<Tensor>>>,
     /// Per head, its flow features.
     flow: Vec<Vec<Tensor>>,
     /// The same frame mirrored, with [`Forecaster::set_mirror_tta`].
@@ -224,19 +221,9 @@ impl Forecaster {
 
     fn encode_pass(&self, image: Tensor, flow: &Tensor, pose: Option<Isometry3<f64>>) -> Cached {
         let rgb = self.oracle.encoder.forward(&image);
-        let own_rgb = self
-            .heads
-            .iter()
-            .map(|h| {
-                h.net
-                    .has_own_encoder()
-                    .then(|| h.net.rgb_features(&image, Vec::new))
-            })
-            .collect();
         Cached {
             image,
             rgb,
-            own_rgb,
             flow: self.heads.iter().map(|h| h.net.encode_flow(flow)).collect(),
             mirrored: None,
             pose,
@@ -307,10 +294,7 @@ impl Forecaster {
             .map(|(i, head)| {
                 let rgb: Vec<Vec<Tensor>> = frames
                     .iter()
-                    .map(|c| {
-                        let feats = c.own_rgb[i].as_ref().unwrap_or(&c.rgb);
-                        feats.iter().map(|t| t.shallow_clone()).collect()
-                    })
+                    .map(|c| c.rgb.iter().map(|t| t.shallow_clone()).collect())
                     .collect();
                 let flow: Vec<Vec<Tensor>> = frames
                     .iter()

@@ -1040,9 +1040,6 @@ fn standardise(x: &Tensor) -> Tensor {
 /// Oracle's, shared by all horizons and frozen, so that each frame is encoded once.
 #[derive(Debug)]
 pub struct DeFNet {
-    /// With [`ModelConfig::own_encoder`]: the forecaster's own RGB encoder, named as the
-    /// Oracle's so that a warm start copies it from there.
-    pub rgb_encoder: Option<RgbEncoder>,
     pub flow_encoder: PyramidEncoder,
     pub rgb_forecaster: RgbForecaster,
     pub flow_forecaster: FlowForecaster,
@@ -1052,9 +1049,6 @@ pub struct DeFNet {
     /// Whether the flow branch is used (the no-flow ablation switches it off).
     pub use_flow: bool,
 }
-
-/// The optimizer's parameter group of a forecaster's own encoder (its own learning rate).
-pub const OWN_ENCODER_GROUP: usize = 1;
 
 /// Intermediate outputs of a forecast.
 pub struct DeFNetOutput {
@@ -1100,12 +1094,6 @@ impl DeFNetOutput {
 impl DeFNet {
     pub fn new(p: &nn::Path, cfg: &ModelConfig, use_flow: bool) -> Self {
         DeFNet {
-            rgb_encoder: cfg.own_encoder.then(|| {
-                let e = RgbEncoder::new((p / "rgb_encoder").set_group(OWN_ENCODER_GROUP), cfg);
-                // Its batch norm (paper preset) keeps the Oracle's statistics.
-                e.set_train(false);
-                e
-            }),
             flow_encoder: PyramidEncoder::new(p / "flow_encoder", 2, &cfg.flow_channels),
             rgb_forecaster: {
                 let f = RgbForecaster::with_warp(
@@ -1152,25 +1140,6 @@ impl DeFNet {
             fusion: zero_conv(p / "fusion", 3, 1, 3),
             use_flow,
         }
-    }
-
-    /// The window features this forecaster reads of one normalised frame (B x 3 x H x W):
-    /// its own encoder's ([`ModelConfig::own_encoder`]), or else `oracle`'s, the Oracle's
-    /// features of that frame, computed on demand (callers cache them across horizons).
-    pub fn rgb_features(
-        &self,
-        image: &Tensor,
-        oracle: impl FnOnce() -> Vec<Tensor>,
-    ) -> Vec<Tensor> {
-        match &self.rgb_encoder {
-            Some(e) => e.forward(image),
-            None => oracle(),
-        }
-    }
-
-    /// Whether this forecaster encodes its window itself ([`ModelConfig::own_encoder`]).
-    pub fn has_own_encoder(&self) -> bool {
-        self.rgb_encoder.is_some()
     }
 
     /// Flow features of one flow field (B x 2 x H x W, pixels), scaled to a unit-ish range.
@@ -1549,77 +1518,6 @@ mod tests {
             moved > 1e-4,
             "the refinement blocks do not reach the forecast ({moved})"
         );
-    }
-
-    #[test]
-    fn a_forecaster_with_its_own_encoder_starts_as_the_oracles_reader_and_trains_it() {
-        tch::manual_seed(8);
-        let cfg = ModelConfig::tiny(5);
-        let dev = tch::Device::Cpu;
-        let ovs = nn::VarStore::new(dev);
-        let oracle = Oracle::new(&ovs.root(), &cfg);
-        let (vs, plain_vs) = (nn::VarStore::new(dev), nn::VarStore::new(dev));
-        let own = DeFNet::new(
-            &vs.root(),
-            &ModelConfig {
-                own_encoder: true,
-                ..cfg.clone()
-            },
-            true,
-        );
-        let plain = DeFNet::new(&plain_vs.root(), &cfg, true);
-        assert!(own.has_own_encoder() && !plain.has_own_encoder());
-        // The forecast stage's warm start: every Oracle variable its namesake, the encoder's
-        // included, and the rest of the two forecasters the same.
-        crate::train::copy_matching(&vs, &ovs);
-        crate::train::copy_matching(&plain_vs, &vs);
-        let encoder_vars = vs
-            .variables()
-            .into_keys()
-            .filter(|n| n.starts_with("rgb_encoder."))
-            .count();
-        assert!(
-            encoder_vars > 0 && encoder_vars < ovs.len(),
-            "{encoder_vars}"
-        );
-        let images: Vec<Tensor> = (0..4)
-            .map(|_| normalise(&Tensor::rand([1, 3, 64, 128], (Kind::Float, dev))))
-            .collect();
-        let flow: Vec<Vec<Tensor>> = (0..4)
-            .map(|_| own.encode_flow(&Tensor::zeros([1, 2, 64, 128], (Kind::Float, dev))))
-            .collect();
-        let oracle_feats: Vec<Vec<Tensor>> = images
-            .iter()
-            .map(|i| tch::no_grad(|| oracle.encoder.forward(i)))
-            .collect();
-        let read_by = |net: &DeFNet| -> Vec<Vec<Tensor>> {
-            images
-                .iter()
-                .zip(&oracle_feats)
-                .map(|(i, o)| net.rgb_features(i, || o.iter().map(Tensor::shallow_clone).collect()))
-                .collect()
-        };
-        let logit = |net: &DeFNet, rgb: &[Vec<Tensor>]| {
-            net.forward(rgb, &flow, (&images[3], None), 64, 128).logit
-        };
-        let own_feats = read_by(&own);
-        let start = tch::no_grad(|| {
-            (logit(&own, &own_feats) - logit(&plain, &read_by(&plain)))
-                .abs()
-                .max()
-                .double_value(&[])
-        });
-        assert_eq!(start, 0.0, "an own encoder must start as the Oracle's");
-        // Its features carry the forecast's gradient back into it; the Oracle's stay frozen.
-        logit(&own, &own_feats).mean(Kind::Float).backward();
-        let reached = vs
-            .variables()
-            .into_iter()
-            .filter(|(n, _)| n.starts_with("rgb_encoder."))
-            .map(|(_, v)| v.grad())
-            .filter(|g| g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0)
-            .count();
-        assert_eq!(reached, encoder_vars, "the own encoder gets no gradient");
     }
 
     #[test]

@@ -14,8 +14,7 @@ use super::losses::{
     pyramid_photometric_loss, sky_bce, smoothness, LossWeights, Views,
 };
 use super::nets::{
-    logit_to_depth, mirror_average, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS,
-    OWN_ENCODER_GROUP, SKY_HEAD_PATH,
+    logit_to_depth, mirror_average, normalise, DeFNet, Oracle, MOTION_HINT_CHANNELS, SKY_HEAD_PATH,
 };
 use super::pose::{PoseNet, PoseNetOptions};
 use crate::weights::WeightFile;
@@ -210,15 +209,6 @@ pub struct TrainOptions {
     /// one starts as the identity. Files from before it: none.
     #[serde(default)]
     pub refine_blocks: usize,
-    /// Forecast stage: the forecaster trains an RGB encoder of its own, started as the
-    /// Oracle's ([`ModelConfig::own_encoder`]); a forecaster keeps that of its `init`.
-    /// Files from before it: off.
-    #[serde(default)]
-    pub own_encoder: bool,
-    /// The own encoder's learning rate as a fraction of `lr` (fine-tuning a backbone slower
-    /// than the layers over it). Files from before it: 1.
-    #[serde(default = "one")]
-    pub own_encoder_lr: f64,
     /// Where the flow input (and the flow-consistency target) comes from: the bags' flow
     /// topic, or DIS on their images with the node's default settings (`flow.*`).
     /// Files from before it: the topic.
@@ -368,10 +358,6 @@ fn default_flow_robust_px() -> f64 {
     DEFAULT_FLOW_ROBUST_PX
 }
 
-fn one() -> f64 {
-    1.0
-}
-
 fn default_prior_weight() -> f64 {
     DEFAULT_PRIOR_WEIGHT
 }
@@ -429,8 +415,6 @@ impl TrainOptions {
             ego_motion: false,
             flow_to_rgb: false,
             refine_blocks: 0,
-            own_encoder: false,
-            own_encoder_lr: 1.0,
             flow_source: FlowSource::Topic,
             wide_baseline: 0,
             mask_out_of_view: false,
@@ -1017,16 +1001,14 @@ fn load_initial(vs: &nn::VarStore, init: &Path, what: &str, strict: bool) -> Res
 
 /// The layers a forecaster grows beside its Oracle's: the inputs it reads beside its window
 /// ([`ModelConfig::ego_motion`], [`ModelConfig::flow_to_rgb`]) and its depth decoder's
-/// residual blocks ([`ModelConfig::decoder_blocks`], at least the Oracle's), the
-/// forecasting block's refinement blocks ([`ModelConfig::refine_blocks`]) and its own RGB
-/// encoder ([`ModelConfig::own_encoder`]).
+/// residual blocks ([`ModelConfig::decoder_blocks`], at least the Oracle's), and the
+/// forecasting block's refinement blocks ([`ModelConfig::refine_blocks`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ForecasterLayers {
     pub ego_motion: bool,
     pub flow_to_rgb: bool,
     pub decoder_blocks: usize,
     pub refine_blocks: usize,
-    pub own_encoder: bool,
 }
 
 /// The layers a forecast run builds: those `opt` asks for and those of the weights it starts
@@ -1042,26 +1024,23 @@ pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
         flow_to_rgb: opt.flow_to_rgb,
         decoder_blocks: opt.decoder_blocks,
         refine_blocks: opt.refine_blocks,
-        own_encoder: opt.own_encoder,
     };
     let of = |c: &Checkpoint| ForecasterLayers {
         ego_motion: c.config.ego_motion,
         flow_to_rgb: c.config.flow_to_rgb,
         decoder_blocks: c.config.decoder_blocks,
         refine_blocks: c.config.refine_blocks,
-        own_encoder: c.config.own_encoder,
     };
     if opt.resume && checkpoint.exists() {
         let had = of(&load_checkpoint(checkpoint)?);
         for (name, asked, had) in [
             ("ego_motion", asked.ego_motion, had.ego_motion),
             ("flow_to_rgb", asked.flow_to_rgb, had.flow_to_rgb),
-            ("own_encoder", asked.own_encoder, had.own_encoder),
         ] {
             anyhow::ensure!(
                 had || !asked,
-                "{}: resuming a forecaster trained without {name}; a resume cannot add it \
-                 (start a new run from it with --init instead)",
+                "{}: resuming a forecaster trained without {name}; a resume cannot add an \
+                 input (start a new run from it with --init instead)",
                 checkpoint.display()
             );
         }
@@ -1094,7 +1073,6 @@ pub fn forecaster_layers(opt: &TrainOptions, checkpoint: &Path) -> Result<Foreca
         flow_to_rgb: asked.flow_to_rgb || had.flow_to_rgb,
         decoder_blocks: asked.decoder_blocks.max(had.decoder_blocks),
         refine_blocks: asked.refine_blocks.max(had.refine_blocks),
-        own_encoder: asked.own_encoder || had.own_encoder,
     };
     if layers != asked {
         tracing::info!(?layers, init = %init.display(), "forecaster layers taken from the initial weights");
@@ -1185,7 +1163,6 @@ pub fn train(
             let layers = forecaster_layers(opt, &weights_path)?;
             (cfg.ego_motion, cfg.flow_to_rgb) = (layers.ego_motion, layers.flow_to_rgb);
             cfg.refine_blocks = layers.refine_blocks;
-            cfg.own_encoder = layers.own_encoder;
             // Blocks beyond the Oracle's start as the identity: the warm start is unchanged.
             cfg.decoder_blocks = cfg.decoder_blocks.max(layers.decoder_blocks);
             (vs, o, cfg)
@@ -1202,7 +1179,6 @@ pub fn train(
     opt.ego_motion = cfg.ego_motion;
     opt.flow_to_rgb = cfg.flow_to_rgb;
     opt.refine_blocks = cfg.refine_blocks;
-    opt.own_encoder = cfg.own_encoder;
     let pose_net = match &opt.stage {
         Stage::Oracle => (opt.pose_source == PoseSource::Learned).then(|| {
             PoseNet::new(
@@ -1290,15 +1266,6 @@ pub fn train(
         "refine_blocks grow the forecasting block: they need the forecast stage"
     );
     anyhow::ensure!(
-        !opt.own_encoder || opt.stage != Stage::Oracle,
-        "own_encoder gives a forecaster an encoder of its own: it needs the forecast stage"
-    );
-    anyhow::ensure!(
-        opt.own_encoder_lr > 0.0 && opt.own_encoder_lr.is_finite(),
-        "own_encoder_lr is a positive fraction of lr, got {}",
-        opt.own_encoder_lr
-    );
-    anyhow::ensure!(
         !opt.flow_to_rgb || opt.use_flow,
         "flow_to_rgb reads the flow: it cannot be combined with the no-flow ablation"
     );
@@ -1364,8 +1331,7 @@ pub fn train(
         Stage::Oracle => None,
         Stage::Forecast { .. } => {
             let d = DeFNet::new(&vs.root(), &cfg, opt.use_flow);
-            // Warm start: the Oracle's decoder, and its encoder for a forecaster with its own
-            // (otherwise the Oracle's stays shared and frozen).
+            // Warm start: the Oracle's decoder (its encoder stays shared and frozen).
             let copied = copy_matching(&vs, &oracle_vs);
             tracing::info!(copied, "warm-started DeFNet from the Oracle");
             if let Some(init) = &opt.init {
@@ -1476,12 +1442,9 @@ pub fn train(
                         ))
                     })
                     .collect();
-                // An own encoder trains here, through every window frame.
                 let rgb: Vec<Vec<Tensor>> = images
                     .iter()
-                    .map(|img| {
-                        net.rgb_features(img, || tch::no_grad(|| oracle.encoder.forward(img)))
-                    })
+                    .map(|img| tch::no_grad(|| oracle.encoder.forward(img)))
                     .collect();
                 let flow: Vec<Vec<Tensor>> = (0..cfg.window)
                     .map(|w| {
@@ -1501,16 +1464,9 @@ pub fn train(
                     .sky_residual
                     .then(|| {
                         tch::no_grad(|| {
-                            let own;
-                            let feats_t = if net.has_own_encoder() {
-                                own = oracle.encoder.forward(image_t);
-                                &own
-                            } else {
-                                &rgb[cfg.window - 1]
-                            };
                             oracle
                                 .decoder
-                                .forward_parts(feats_t, image_t, None, Some(None))
+                                .forward_parts(&rgb[cfg.window - 1], image_t, None, Some(None))
                                 .1
                         })
                     })
@@ -1585,11 +1541,7 @@ pub fn train(
                     .map_or(0.0, |m| started.elapsed().as_secs_f64() / (m * 60.0)),
             )
             .min(1.0);
-        let lr = opt.lr * (0.1 + 0.45 * (1.0 + (std::f64::consts::PI * frac).cos()));
-        optimizer.set_lr(lr);
-        if cfg.own_encoder {
-            optimizer.set_lr_group(OWN_ENCODER_GROUP, lr * opt.own_encoder_lr);
-        }
+        optimizer.set_lr(opt.lr * (0.1 + 0.45 * (1.0 + (std::f64::consts::PI * frac).cos())));
         optimizer.backward_step_clip_norm(&loss, 1.0);
         last = loss.double_value(&[]);
         done = step;
@@ -1879,7 +1831,6 @@ mod tests {
             flow_to_rgb,
             decoder_blocks: 0,
             refine_blocks: 0,
-            own_encoder: false,
         };
         let flow = saved("flow", false, true);
         let ego = saved("ego", true, false);
@@ -1974,32 +1925,6 @@ mod tests {
                 .expect_err("a resume cannot grow the blocks");
             assert!(err.to_string().contains(&format!("{name} blocks")), "{err}");
         }
-        // An own encoder: an init's stays, the option adds one, and a resume cannot.
-        let own = saved("own", false, true);
-        let mut c = load_checkpoint(&own).expect("its JSON");
-        c.config.own_encoder = true;
-        let json = serde_json::to_string(&c).expect("a checkpoint serialises");
-        std::fs::write(dir.path().join("own.json"), json).expect("writing");
-        let with_own = ForecasterLayers {
-            own_encoder: true,
-            ..inputs(false, true)
-        };
-        assert_eq!(
-            got(&run(Some(&own), false, false, false), &absent),
-            with_own
-        );
-        let asking_own = |mut o: TrainOptions| {
-            o.own_encoder = true;
-            o
-        };
-        assert_eq!(
-            got(&asking_own(run(Some(&flow), false, false, false)), &absent),
-            with_own
-        );
-        assert_eq!(got(&run(None, true, false, false), &own), with_own);
-        let err = forecaster_layers(&asking_own(run(None, true, false, false)), &flow)
-            .expect_err("a resume cannot add an encoder");
-        assert!(err.to_string().contains("own_encoder"), "{err}");
     }
 
     /// A tensor of `shape` uniform in [0, 1) from `rng`.
