@@ -306,13 +306,19 @@ pub fn horizon_velocity_warp(
     k: usize,
     depth: &[f32],
 ) -> Option<Vec<f32>> {
+    warp_by(seq, depth, &horizon_velocity_motion(seq, t, k)?)
+}
+
+/// A depth image of `seq` at the ground truth's size forward-warped by `motion`
+/// ([`forward_warp_depth`]); `None` without camera intrinsics.
+fn warp_by(seq: &Sequence, depth: &[f32], motion: &Isometry3<f64>) -> Option<Vec<f32>> {
     let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
     Some(forward_warp_depth(
         depth,
         h,
         w,
         source_intrinsics(seq)?,
-        &horizon_velocity_motion(seq, t, k)?,
+        motion,
     ))
 }
 
@@ -329,14 +335,7 @@ pub fn constant_velocity_warp(
     k: usize,
     depth: &[f32],
 ) -> Option<Vec<f32>> {
-    let (w, h) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
-    Some(forward_warp_depth(
-        depth,
-        h,
-        w,
-        source_intrinsics(seq)?,
-        &constant_velocity_motion(seq, t, k)?,
-    ))
+    warp_by(seq, depth, &constant_velocity_motion(seq, t, k)?)
 }
 
 /// A forecaster for one horizon, loaded from its weights.
@@ -1160,14 +1159,10 @@ pub fn evaluate(
                         if let Some(cv) = horizon_velocity_warp(&seq, t, k, gt_t) {
                             preds.push(("ref_gt_cv_warp_horizon".into(), cv));
                         }
-                        if let (Some(m), Some(intr)) =
-                            (true_motion(&seq, t, k), source_intrinsics(&seq))
+                        if let Some(warped) =
+                            true_motion(&seq, t, k).and_then(|m| warp_by(&seq, gt_t, &m))
                         {
-                            let (sw, sh) = (seq.source_size.0 as usize, seq.source_size.1 as usize);
-                            preds.push((
-                                "ref_gt_true_warp".into(),
-                                forward_warp_depth(gt_t, sh, sw, intr, &m),
-                            ));
+                            preds.push(("ref_gt_true_warp".into(), warped));
                         }
                     }
                     let idx = window(&cfg, t);
