@@ -298,17 +298,6 @@ pub fn horizon_velocity_motion(seq: &Sequence, t: usize, k: usize) -> Option<Iso
     ))
 }
 
-/// Depth of frame t (at the ground truth's size) forward-warped by
-/// [`horizon_velocity_motion`].
-pub fn horizon_velocity_warp(
-    seq: &Sequence,
-    t: usize,
-    k: usize,
-    depth: &[f32],
-) -> Option<Vec<f32>> {
-    warp_by(seq, depth, &horizon_velocity_motion(seq, t, k)?)
-}
-
 /// A depth image of `seq` at the ground truth's size forward-warped by `motion`
 /// ([`forward_warp_depth`]); `None` without camera intrinsics.
 fn warp_by(seq: &Sequence, depth: &[f32], motion: &Isometry3<f64>) -> Option<Vec<f32>> {
@@ -325,17 +314,6 @@ fn warp_by(seq: &Sequence, depth: &[f32], motion: &Isometry3<f64>) -> Option<Vec
 /// The true motion `T_{t+k, t}` from odometry.
 pub fn true_motion(seq: &Sequence, t: usize, k: usize) -> Option<Isometry3<f64>> {
     Some(seq.frames[t + k].pose?.inverse() * seq.frames[t].pose?)
-}
-
-/// Depth of frame t (at the ground truth's size) forward-warped by the constant-velocity
-/// ego-motion. `None` without odometry for frames t-1 and t.
-pub fn constant_velocity_warp(
-    seq: &Sequence,
-    t: usize,
-    k: usize,
-    depth: &[f32],
-) -> Option<Vec<f32>> {
-    warp_by(seq, depth, &constant_velocity_motion(seq, t, k)?)
 }
 
 /// A forecaster for one horizon, loaded from its weights.
@@ -1142,22 +1120,25 @@ pub fn evaluate(
                             to_gt_size(&oracle_depth[t + k], seq.source_size),
                         ),
                     ];
-                    // Drives without odometry have no constant-velocity baseline.
-                    if let Some(cv) = constant_velocity_warp(&seq, t, k, &preds[0].1) {
-                        preds.push(("cv_warp".into(), cv));
-                    }
-                    if let Some(cv) = horizon_velocity_warp(&seq, t, k, &preds[0].1) {
-                        preds.push(("cv_warp_horizon".into(), cv));
+                    // The constant-velocity motions, once for the Oracle's depth and the
+                    // true depth; drives without odometry have none.
+                    let cv_motions = [
+                        ("cv_warp", constant_velocity_motion(&seq, t, k)),
+                        ("cv_warp_horizon", horizon_velocity_motion(&seq, t, k)),
+                    ];
+                    for (name, m) in &cv_motions {
+                        if let Some(cv) = m.as_ref().and_then(|m| warp_by(&seq, &preds[0].1, m)) {
+                            preds.push(((*name).into(), cv));
+                        }
                     }
                     // Headroom: what perfect current depth would give (ground truth of t,
                     // copied, and warped by constant velocity and by the true ego-motion).
                     if let Some(gt_t) = seq.frames[t].depth_gt.as_ref() {
                         preds.push(("ref_gt_copy_last".into(), gt_t.clone()));
-                        if let Some(cv) = constant_velocity_warp(&seq, t, k, gt_t) {
-                            preds.push(("ref_gt_cv_warp".into(), cv));
-                        }
-                        if let Some(cv) = horizon_velocity_warp(&seq, t, k, gt_t) {
-                            preds.push(("ref_gt_cv_warp_horizon".into(), cv));
+                        for (name, m) in &cv_motions {
+                            if let Some(cv) = m.as_ref().and_then(|m| warp_by(&seq, gt_t, m)) {
+                                preds.push((format!("ref_gt_{name}"), cv));
+                            }
                         }
                         if let Some(warped) =
                             true_motion(&seq, t, k).and_then(|m| warp_by(&seq, gt_t, &m))
